@@ -127,7 +127,9 @@ def resolve_dataset(dataset: str | minari.MinariDataset, download: bool = True, 
         raise DatasetNotFoundError(_not_found_message(dataset, "is not in the local Minari store"))
     if not _remote_reachable(timeout):
         raise DatasetNotFoundError(
-            _not_found_message(dataset, f"is not in the local Minari store and Minari's remote did not answer within {timeout:g} s")
+            _not_found_message(
+                dataset, f"is not in the local Minari store and Minari's remote did not answer within {timeout:g} s"
+            )
         )
     try:
         minari.download_dataset(dataset)
@@ -168,7 +170,9 @@ def check_spaces(dataset: minari.MinariDataset, observation_space: spaces.Space,
                 + (f" ({dataset.env_spec.id})" if dataset.env_spec is not None else "")
                 + " or another dataset."
             )
-    if not (np.allclose(action_space.low, dataset.action_space.low) and np.allclose(action_space.high, dataset.action_space.high)):
+    if not (
+        np.allclose(action_space.low, dataset.action_space.low) and np.allclose(action_space.high, dataset.action_space.high)
+    ):
         raise DatasetError(
             f"The env's action bounds [{action_space.low}, {action_space.high}] differ from dataset '{name}''s "
             f"[{dataset.action_space.low}, {dataset.action_space.high}]."

@@ -99,9 +99,10 @@ class MutualInformationRegularizer(DiversityRegularizer):
                 scaled_action, hidden = policy.actor.step(obs.reshape(n_models * batch, -1).detach(), previous, hidden)
             action = policy.unscale_action_tensor(scaled_action).reshape(n_models, batch, -1)
             # every elite on every trajectory's step: (scorer, generator * batch, out)
-            mean, logstd = dynamics.forward_normalized(obs.reshape(1, n_models * batch, -1).expand(n_models, -1, -1).reshape(
-                n_models, n_models * batch, -1
-            ), action.reshape(1, n_models * batch, -1).expand(n_models, -1, -1))
+            mean, logstd = dynamics.forward_normalized(
+                obs.reshape(1, n_models * batch, -1).expand(n_models, -1, -1).reshape(n_models, n_models * batch, -1),
+                action.reshape(1, n_models * batch, -1).expand(n_models, -1, -1),
+            )
             mean = mean.reshape(n_models, n_models, batch, -1)  # (scorer, generator, batch, out)
             logstd = logstd.reshape(n_models, n_models, batch, -1)
             own_mean, own_logstd = mean[diagonal, diagonal], logstd[diagonal, diagonal]  # (generator, batch, out)
@@ -118,7 +119,7 @@ class MutualInformationRegularizer(DiversityRegularizer):
         log_posterior = log_lik[diagonal, diagonal] - th.logsumexp(log_lik, dim=1)  # (generator, batch)
         loss = -(log_posterior.mean()) - math.log(n_models)
         accuracy = (log_lik.argmax(dim=1) == diagonal.unsqueeze(1)).float().mean()
-        return loss, {"diversity_loss": float(loss), "posterior_accuracy": float(accuracy)}
+        return loss, {"diversity_loss": loss.item(), "posterior_accuracy": accuracy.item()}
 
 
 def make_diversity_regularizer(regularizer: str | DiversityRegularizer | None) -> DiversityRegularizer | None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import itertools
 import math
 from typing import Any
 
@@ -99,7 +100,7 @@ class DynamicsEnsemble(nn.Module):
 
         in_dim, out_dim = obs_dim + action_dim, obs_dim + 1
         sizes = [in_dim, *self.net_arch]
-        self.hidden_layers = nn.ModuleList(EnsembleLinear(n_init_models, i, o) for i, o in zip(sizes[:-1], sizes[1:]))
+        self.hidden_layers = nn.ModuleList(EnsembleLinear(n_init_models, i, o) for i, o in itertools.pairwise(sizes))
         self.output_layer = EnsembleLinear(n_init_models, sizes[-1], 2 * out_dim)
         self.activation = activation_fn()
         self.max_logstd = nn.Parameter(th.full((1, 1, out_dim), 0.25))
@@ -116,6 +117,7 @@ class DynamicsEnsemble(nn.Module):
         self.register_buffer("elite_indices", th.arange(n_models))
         self.register_buffer("holdout_mse", th.full((n_init_models,), np.inf))
         self.register_buffer("fitted", th.tensor(False))
+        self.holdout_indices: np.ndarray | None = None
         self.optimizer = self.make_optimizer()
         self.to(get_device(device))
 
@@ -293,6 +295,8 @@ class DynamicsEnsemble(nn.Module):
         n = data.n_transitions
         n_holdout = max(int(n * self.holdout_ratio), 1) if n > 1 else 0
         perm = rng.permutation(n)
+        # kept (not saved) so that callers can re-evaluate the model on the data it never trained on
+        self.holdout_indices = np.sort(perm[:n_holdout])
         holdout = self._tensors(data, perm[:n_holdout])
         train_idx = perm[n_holdout:] if n_holdout < n else perm
         train = self._tensors(data, train_idx)
@@ -300,6 +304,7 @@ class DynamicsEnsemble(nn.Module):
 
         best_mse = self.holdout_losses(*holdout)
         best_state = copy.deepcopy(self.state_dict())
+        reference_mse = best_mse.clone()
         epochs_since_update, epoch = 0, 0
         bar = tqdm(desc="dynamics epochs", disable=not progress_bar, unit="epoch")
         self.train()
@@ -316,10 +321,15 @@ class DynamicsEnsemble(nn.Module):
                 losses.append(loss.item())
             epoch += 1
             mse = self.holdout_losses(*holdout)
-            improved = (best_mse - mse) / best_mse.clamp_min(1e-12) > 0.01
+            # each member keeps the weights of its lowest holdout MSE so far; only a 1% improvement resets the
+            # early-stopping count (MBPO's rule), measured from the last such epoch
+            improved = mse < best_mse
             if improved.any():
                 self._keep_best(best_state, improved)
                 best_mse = th.where(improved, mse, best_mse)
+            significant = (reference_mse - mse) / reference_mse.clamp_min(1e-12) > 0.01
+            if significant.any():
+                reference_mse = th.where(significant, mse, reference_mse)
                 epochs_since_update = 0
             else:
                 epochs_since_update += 1
@@ -349,6 +359,23 @@ class DynamicsEnsemble(nn.Module):
                 best_state[name][improved] = value[improved]
             elif name in ("max_logstd", "min_logstd"):
                 best_state[name].copy_(value)
+
+    @th.no_grad()
+    def evaluate_nll(self, data: OfflineData, indices: np.ndarray | None = None) -> float:
+        """
+        Mean negative log-likelihood per transition under the elites, in the data's units.
+
+        :param data: the offline transitions
+        :param indices: the transitions to use (all when ``None``; ``self.holdout_indices`` after :meth:`fit`)
+        :return: the NLL averaged over elites and transitions
+        """
+        index = np.arange(data.n_transitions) if indices is None else np.asarray(indices)
+        total = 0.0
+        for start in range(0, len(index), 8192):
+            sl = index[start : start + 8192]
+            log_prob = self.log_prob(data.observations[sl], data.actions[sl], data.next_observations[sl], data.rewards[sl])
+            total += float(-log_prob.mean(0).sum())
+        return total / len(index)
 
     # ------------------------------------------------------------------ numpy inspection API
     def _as_tensor(self, x: np.ndarray | th.Tensor) -> th.Tensor:

@@ -145,4 +145,3 @@ def model_rollout(
     if uncertainties:
         stats["uncertainty_mean"] = float(th.stack(uncertainties).mean())
     return segments, stats
-

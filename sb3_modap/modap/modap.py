@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import copy
+import io
+import pathlib
 import time
 from collections import deque
 from typing import Any, ClassVar, TypeVar
@@ -17,7 +20,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import get_schedule_fn, polyak_update
+from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_modap.common.data import (
@@ -204,7 +207,11 @@ class MoDAP(OffPolicyAlgorithm):
         self.ent_coef_optimizer: th.optim.Adam | None = None
         self.n_models, self.n_init_models = n_models, n_init_models
         self.rollout_length, self.rollout_batch_size, self.rollout_freq = rollout_length, rollout_batch_size, rollout_freq
-        self.model_retain_iterations, self.real_ratio, self.hidden_refresh_freq = model_retain_iterations, real_ratio, hidden_refresh_freq
+        self.model_retain_iterations, self.real_ratio, self.hidden_refresh_freq = (
+            model_retain_iterations,
+            real_ratio,
+            hidden_refresh_freq,
+        )
         self.diversity_regularizer = make_diversity_regularizer(diversity_regularizer)
         self.diversity_coef, self.diversity_batch_size = diversity_coef, diversity_batch_size
         self.model_update_steps, self.dynamics_batch_size = model_update_steps, dynamics_batch_size
@@ -217,6 +224,8 @@ class MoDAP(OffPolicyAlgorithm):
         self.dataset_id: str | None = None
         self.ref_scores: tuple[float | None, float | None] = (None, None)
         self._iteration = 0
+        # the last model update's statistics (also logged under dynamics/)
+        self.dynamics_stats: dict[str, float] = {}
         self._last_rollout_step: int | None = None
         if minari_dataset is not None:
             assert self.observation_space is not None and self.action_space is not None
@@ -371,8 +380,8 @@ class MoDAP(OffPolicyAlgorithm):
                     f"The given dynamics ensemble models obs_dim={pretrained.obs_dim}, action_dim={pretrained.action_dim}; "
                     f"the env has {obs_dim} and {action_dim}."
                 )
-            self.dynamics = pretrained.to(self.device)
-            # the ensemble is the model's own from now on: a later learn() must not change the caller's copy
+            # a copy: model updates must not change the caller's ensemble (the paper reuses one across seeds)
+            self.dynamics = copy.deepcopy(pretrained).to(self.device)
             self._pretrained_dynamics = None
             kwargs = self.dynamics._constructor_kwargs()
             self.n_models, self.n_init_models = kwargs.pop("n_models"), kwargs.pop("n_init_models")
@@ -406,7 +415,9 @@ class MoDAP(OffPolicyAlgorithm):
         return ent_coef, loss.item()
 
     def _sample_batch(self, batch_size: int) -> SegmentSamples:
-        n_real = batch_size if self.model_buffer is None or len(self.model_buffer) == 0 else int(round(self.real_ratio * batch_size))
+        n_real = (
+            batch_size if self.model_buffer is None or len(self.model_buffer) == 0 else round(self.real_ratio * batch_size)
+        )
         parts = []
         if n_real > 0:
             parts.append(self._real_segments(self._random_starts(n_real)))
@@ -505,17 +516,21 @@ class MoDAP(OffPolicyAlgorithm):
     def _update_dynamics(self) -> None:
         """The model update of an iteration: ``L_MLE + diversity_coef * L_div`` on the elites (none without a regulariser)."""
         real = self._real_tensors()
-        regularizer = self.diversity_regularizer
+        # load(path, diversity_regularizer="mi") (rl_zoo3's -i) sets the attribute to a str
+        regularizer = self.diversity_regularizer = make_diversity_regularizer(self.diversity_regularizer)
         if regularizer is None or self.model_update_steps == 0:
             # frozen models: measure what the MI objective would see, for comparison with MoDAP runs
             with th.no_grad():
                 _, stats = MutualInformationRegularizer(self.rollout_length).loss(
-                    self.dynamics, self.policy, self._real_segments(self._random_starts(self.diversity_batch_size)), self._termination
+                    self.dynamics,
+                    self.policy,
+                    self._real_segments(self._random_starts(self.diversity_batch_size)),
+                    self._termination,
                 )
                 mle = self._mle_loss(real)
-            self.logger.record("dynamics/mle_loss", float(mle))
-            self.logger.record("dynamics/posterior_accuracy", stats["posterior_accuracy"])
-            self.logger.record("dynamics/diversity_loss", stats["diversity_loss"])
+            self.dynamics_stats = {"mle_loss": mle.item() / self.dynamics.n_models, **stats}
+            for key, value in self.dynamics_stats.items():
+                self.logger.record(f"dynamics/{key}", value)
             return
         self.policy.set_training_mode(False)
         self.dynamics.train()
@@ -523,7 +538,10 @@ class MoDAP(OffPolicyAlgorithm):
         for _ in range(self.model_update_steps):
             mle = self._mle_loss(real)
             div_loss, stats = regularizer.loss(
-                self.dynamics, self.policy, self._real_segments(self._random_starts(self.diversity_batch_size)), self._termination
+                self.dynamics,
+                self.policy,
+                self._real_segments(self._random_starts(self.diversity_batch_size)),
+                self._termination,
             )
             # both losses summed over the elites: each model minimises its own L_MLE + lambda * L_div
             loss = mle + self.diversity_coef * self.dynamics.n_models * div_loss
@@ -533,9 +551,10 @@ class MoDAP(OffPolicyAlgorithm):
             mle_losses.append(mle.item() / self.dynamics.n_models)
             div_stats.append(stats)
         self.dynamics.eval()
-        self.logger.record("dynamics/mle_loss", float(np.mean(mle_losses)))
-        for key in div_stats[-1]:
-            self.logger.record(f"dynamics/{key}", float(np.mean([s[key] for s in div_stats])))
+        self.dynamics_stats = {"mle_loss": float(np.mean(mle_losses))}
+        self.dynamics_stats.update({key: float(np.mean([s[key] for s in div_stats])) for key in div_stats[-1]})
+        for key, value in self.dynamics_stats.items():
+            self.logger.record(f"dynamics/{key}", value)
 
     def _mle_loss(self, real: dict[str, th.Tensor]) -> th.Tensor:
         idx = self._random_starts(self.dynamics_batch_size)
@@ -552,7 +571,9 @@ class MoDAP(OffPolicyAlgorithm):
         """
         self._real_tensors()
         assert self.offline_data is not None
-        summary = self.dynamics.fit(self.offline_data, logger=None, progress_bar=progress_bar, seed=self.seed, verbose=self.verbose)
+        summary = self.dynamics.fit(
+            self.offline_data, logger=None, progress_bar=progress_bar, seed=self.seed, verbose=self.verbose
+        )
         if self.verbose >= 1:
             print(f"Dynamics ensemble trained in {summary['epochs']} epochs; elites {summary['elite_indices'].tolist()}")
         return summary
@@ -577,7 +598,9 @@ class MoDAP(OffPolicyAlgorithm):
         :param progress_bar: display a progress bar (tqdm and rich)
         :return: the trained model
         """
-        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
         self._real_tensors()
         if not self.dynamics.is_fitted:
             self.pretrain_dynamics(progress_bar=progress_bar)
@@ -642,6 +665,37 @@ class MoDAP(OffPolicyAlgorithm):
         self.logger.dump(step=self.num_timesteps)
 
     # ------------------------------------------------------------------ save / load
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfMoDAP],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfMoDAP:
+        """
+        Load a model saved with :meth:`save` (SB3's ``load``); the dataset is not loaded until the next ``learn()``.
+
+        :param path: the zip file
+        :param env: the environment (optional: prediction and evaluation work without it)
+        :param device: the device to load onto
+        :param custom_objects: objects replacing saved ones, as in SB3
+        :param print_system_info: print the system info of the saving and loading machines
+        :param force_reset: reset the env before training (SB3)
+        :return: the model
+        """
+        try:
+            return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+        except FileNotFoundError:
+            raise
+        except Exception as exc:
+            raise ValueError(
+                f"Could not load a MoDAP model from {path!r}: {exc}. Is it a zip written by MoDAP.save()?"
+            ) from exc
+
     def _excluded_save_params(self) -> list[str]:
         return [
             *super()._excluded_save_params(),
@@ -691,4 +745,3 @@ def _check_action_space(env: GymEnv | str | None) -> None:
             f"MoDAP needs a continuous (Box) action space, the env has {space}. "
             "Discrete actions are not supported: use a continuous-control env."
         )
-

@@ -1,0 +1,373 @@
+"""MoDAP end to end: construction, learning, diversity, logging, save/load, errors."""
+
+from __future__ import annotations
+
+import csv
+import os
+import uuid
+
+import gymnasium as gym
+import minari
+import numpy as np
+import pytest
+import torch as th
+from minari.data_collector import EpisodeBuffer
+from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import configure
+
+from sb3_modap import DiversityRegularizer, MlpGruPolicy, MoDAP
+from sb3_modap.common.data import DatasetError
+from sb3_modap.common.embedded import EMBEDDED_BEHAVIOUR_RETURNS, EMBEDDED_DATASETS
+from sb3_modap.common.rollout import model_rollout
+
+TINY = dict(
+    n_models=2,
+    n_init_models=3,
+    rollout_length=3,
+    rollout_batch_size=64,
+    rollout_freq=16,
+    batch_size=16,
+    model_update_steps=2,
+    diversity_batch_size=16,
+    policy_kwargs=dict(net_arch=[16], gru_hidden_size=8),
+    dynamics_kwargs=dict(net_arch=[16], max_epochs=2),
+    seed=0,
+)
+
+
+def make_pendulum_dataset(n_episodes: int = 3, noise: float = 0.0, source: str | None = None) -> minari.MinariDataset:
+    """A Pendulum-v1 dataset: uniform-random actions, or the episodes of ``source`` with observation noise."""
+    rng = np.random.default_rng(0)
+    buffers = []
+    if source is not None:
+        for i, ep in enumerate(minari.load_dataset(source).iterate_episodes()):
+            obs = ep.observations + rng.normal(0.0, noise, ep.observations.shape)
+            buffers.append(
+                EpisodeBuffer(
+                    id=i,
+                    observations=obs,
+                    actions=ep.actions,
+                    rewards=ep.rewards,
+                    terminations=ep.terminations,
+                    truncations=ep.truncations,
+                    infos={},
+                )
+            )
+    else:
+        env = gym.make("Pendulum-v1", max_episode_steps=50)
+        for i in range(n_episodes):
+            obs, _ = env.reset(seed=i)
+            observations, actions, rewards = [obs], [], []
+            for _ in range(50):
+                action = rng.uniform(-2, 2, size=(1,)).astype(np.float32)
+                obs, reward, *_ = env.step(action)
+                observations.append(obs)
+                actions.append(action)
+                rewards.append(reward)
+            buffers.append(
+                EpisodeBuffer(
+                    id=i,
+                    observations=np.array(observations),
+                    actions=np.array(actions),
+                    rewards=np.array(rewards),
+                    terminations=np.zeros(50, bool),
+                    truncations=np.eye(50, dtype=bool)[-1],
+                    infos={},
+                )
+            )
+    return minari.create_dataset_from_buffers(
+        f"test/pendulum/tiny{uuid.uuid4().hex[:8]}-v0",
+        buffers,
+        env="Pendulum-v1",
+        algorithm_name="test",
+        ref_min_score=-1500.0,
+        ref_max_score=-150.0,
+    )
+
+
+@pytest.fixture(scope="module")
+def dataset() -> minari.MinariDataset:
+    return make_pendulum_dataset()
+
+
+def params_of(model: MoDAP) -> list[th.Tensor]:
+    return [p.detach().clone() for p in [*model.policy.parameters(), *model.dynamics.parameters()]]
+
+
+def rollout_actions(model: MoDAP, seed: int = 3, n_steps: int = 15) -> np.ndarray:
+    env = gym.make("Pendulum-v1")
+    obs, _ = env.reset(seed=seed)
+    state, actions = None, []
+    for step in range(n_steps):
+        action, state = model.predict(obs, state=state, episode_start=np.array([step == 0]), deterministic=True)
+        actions.append(action)
+        obs, *_ = env.step(action)
+    return np.array(actions)
+
+
+@pytest.mark.parametrize("regularizer", ["mi", None])
+def test_learn_and_predict(dataset, regularizer):
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, diversity_regularizer=regularizer, **TINY)
+    before = params_of(model)
+    model.learn(40)
+    assert model.num_timesteps == 40
+    assert model.dynamics.is_fitted
+    assert model.model_buffer is not None and len(model.model_buffer) > 0
+    after = params_of(model)
+    changed = [not th.equal(a, b) for a, b in zip(before, after)]
+    assert any(changed)
+    # batched observations from a VecEnv: one action and one state row per env
+    vec_env = make_vec_env("Pendulum-v1", n_envs=3, seed=0)
+    obs = vec_env.reset()
+    actions, state = model.predict(obs, state=None, episode_start=np.ones(3, bool), deterministic=True)
+    assert actions.shape == (3, 1) and state[0].shape == (1, 3, 8) and state[1].shape == (3, 1)
+    assert np.all(np.abs(actions) <= 2.0)
+    # the state matters: a reset at episode_start gives the zero-history action again
+    fresh, _ = model.predict(obs, state=None, episode_start=np.ones(3, bool), deterministic=True)
+    carried, _ = model.predict(obs, state=state, episode_start=np.zeros(3, bool), deterministic=True)
+    reset, _ = model.predict(obs, state=state, episode_start=np.ones(3, bool), deterministic=True)
+    np.testing.assert_allclose(reset, fresh, atol=1e-6)
+    assert not np.allclose(carried, fresh)
+
+
+def test_frozen_models_without_regularizer(dataset):
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, diversity_regularizer=None, **TINY)
+    model.pretrain_dynamics()
+    fitted = [p.detach().clone() for p in model.dynamics.parameters()]
+    model.learn(50)
+    assert all(th.equal(a, b) for a, b in zip(fitted, model.dynamics.parameters()))
+    assert 0.0 <= model.dynamics_stats["posterior_accuracy"] <= 1.0
+
+
+def test_env_and_dataset_defaults(dataset):
+    # env recovered from the dataset
+    model = MoDAP("MlpGruPolicy", None, dataset=dataset, **TINY)
+    assert model.observation_space.shape == (3,) and model.env_id == "Pendulum-v1"
+    # dataset defaulted from the env: the embedded dataset of Pendulum-v1
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", **TINY)
+    assert model.dataset_id == EMBEDDED_DATASETS["Pendulum-v1"]
+    with pytest.raises(DatasetError, match="dataset="):
+        MoDAP("MlpGruPolicy", "MountainCarContinuous-v0", **TINY)
+
+
+def test_logged_values(dataset, tmp_path):
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **TINY)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    eval_callback = EvalCallback(gym.make("Pendulum-v1"), eval_freq=30, n_eval_episodes=1, verbose=0)
+    model.learn(60, callback=eval_callback, log_interval=20)
+    with open(tmp_path / "progress.csv") as file:
+        rows = list(csv.DictReader(file))
+    keys = {key for row in rows for key, value in row.items() if value != ""}
+    for key in (
+        "train/actor_loss",
+        "train/critic_loss",
+        "train/ent_coef",
+        "dynamics/mle_loss",
+        "dynamics/diversity_loss",
+        "dynamics/posterior_accuracy",
+        "rollout/reward_mean",
+        "rollout/termination_rate",
+        "eval/mean_reward",
+        "eval/normalized_score",
+    ):
+        assert key in keys, f"{key} not logged"
+    row = next(row for row in rows if row.get("eval/mean_reward"))
+    expected = 100 * (float(row["eval/mean_reward"]) + 1500.0) / 1350.0
+    assert float(row["eval/normalized_score"]) == pytest.approx(expected, rel=1e-5)
+
+
+@pytest.mark.parametrize("with_env", [True, False])
+def test_save_load_roundtrip(dataset, tmp_path, with_env):
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **TINY)
+    model.learn(40)
+    path = tmp_path / "modap.zip"
+    model.save(path)
+    loaded = MoDAP.load(path, env=gym.make("Pendulum-v1") if with_env else None)
+    np.testing.assert_allclose(rollout_actions(model), rollout_actions(loaded), atol=1e-6)
+    probe_obs = np.random.default_rng(0).normal(size=(7, 3)).astype(np.float32)
+    probe_act = np.random.default_rng(1).uniform(-2, 2, size=(7, 1)).astype(np.float32)
+    for a, b in zip(model.dynamics.predict(probe_obs, probe_act), loaded.dynamics.predict(probe_obs, probe_act)):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    assert th.equal(model.dynamics.elite_indices, loaded.dynamics.elite_indices)
+    assert loaded.dataset_id == model.dataset_id and loaded.offline_data is None  # loading touches no data
+    assert loaded.log_ent_coef.item() == pytest.approx(model.log_ent_coef.item())
+    mean_reward, _ = evaluate_policy(loaded, gym.make("Pendulum-v1"), n_eval_episodes=1)
+    assert np.isfinite(mean_reward)
+    # training continues from the loaded state, with the dataset reloaded from its id
+    before = params_of(loaded)
+    loaded.learn(20, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 60
+    assert any(not th.equal(a, b) for a, b in zip(before, params_of(loaded)))
+
+
+def test_policy_save_load_alone(dataset, tmp_path):
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **TINY)
+    model.policy.save(tmp_path / "policy.pth")
+    policy = MlpGruPolicy.load(tmp_path / "policy.pth")
+    assert policy.gru_hidden_size == 8
+    obs = np.zeros(3, np.float32)
+    np.testing.assert_allclose(model.policy.predict(obs, deterministic=True)[0], policy.predict(obs, deterministic=True)[0])
+
+
+def test_reproducible_under_seed(dataset):
+    runs = []
+    for _ in range(2):
+        model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **TINY)
+        model.learn(40)
+        runs.append(params_of(model))
+    assert all(th.equal(a, b) for a, b in zip(*runs))
+
+
+def test_pretrained_dynamics_is_shared_not_changed(dataset, tmp_path):
+    first = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **TINY)
+    first.pretrain_dynamics()
+    ensemble_path = str(tmp_path / "ensemble.pt")
+    first.dynamics.save(ensemble_path)
+    pretrained = first.dynamics
+    original = [p.detach().clone() for p in pretrained.parameters()]
+    for seed, source in ((1, pretrained), (2, ensemble_path)):
+        model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, dynamics=source, **{**TINY, "seed": seed})
+        model.learn(40)  # "mi": the model's copy of the elites is trained
+        assert not all(th.equal(a, b) for a, b in zip(original, model.dynamics.parameters()))
+    assert all(th.equal(a, b) for a, b in zip(original, pretrained.parameters()))
+
+
+def test_custom_regularizer(dataset):
+    class ShrinkStd(DiversityRegularizer):
+        def __init__(self):
+            self.calls = 0
+
+        def loss(self, dynamics, policy, start, termination_fn=None):
+            self.calls += 1
+            _, logstd = dynamics.forward_normalized(
+                start.observations[:, 0], policy.unscale_action_tensor(start.actions[:, 0])
+            )
+            return logstd.mean(), {"mean_logstd": logstd.mean().item()}
+
+    regularizer = ShrinkStd()
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, diversity_regularizer=regularizer, **TINY)
+    model.learn(40)
+    # iterations end at steps 16 and 32: two model updates of model_update_steps each
+    assert regularizer.calls == 2 * TINY["model_update_steps"]
+    assert "mean_logstd" in model.dynamics_stats
+
+
+def test_uncertainty_penalty_lowers_rollout_rewards(dataset):
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **TINY)
+    model.pretrain_dynamics()
+    start = model._real_segments(th.arange(32))
+    rewards = []
+    for penalty in (0.0, 1.0):
+        th.manual_seed(0)
+        segments, stats = model_rollout(
+            model.policy, model.dynamics, start, 3, model._termination, uncertainty_penalty=penalty
+        )
+        rewards.append(segments.rewards)
+    assert th.all(rewards[1] < rewards[0])
+    assert stats["uncertainty_mean"] > 0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(n_models=4, n_init_models=3), "n_models"),
+        (dict(diversity_regularizer="entropy"), "diversity_regularizer"),
+        (dict(real_ratio=1.5), "real_ratio"),
+        (dict(rollout_length=0), "rollout_length"),
+        (dict(dynamics_kwargs=dict(n_models=3)), "dynamics_kwargs"),
+    ],
+)
+def test_parameter_errors(dataset, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **{**TINY, **kwargs})
+
+
+def test_input_errors(dataset, tmp_path):
+    with pytest.raises(ValueError, match="Box"):
+        MoDAP("MlpGruPolicy", "CartPole-v1", dataset=dataset, **TINY)
+    with pytest.raises(DatasetError, match="does-not-exist"):
+        MoDAP("MlpGruPolicy", "Pendulum-v1", dataset="test/does-not-exist-v0", **TINY)
+    with pytest.raises(DatasetError, match="observation space"):
+        MoDAP("MlpGruPolicy", "MountainCarContinuous-v0", dataset=dataset, **TINY)
+    corrupt = tmp_path / "corrupt.zip"
+    corrupt.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="MoDAP"):
+        MoDAP.load(corrupt)
+
+
+def test_learns_from_medium_data():
+    """On the embedded medium Pendulum-v1 data, MoDAP beats the midpoint of random and behaviour returns."""
+    dataset_id = EMBEDDED_DATASETS["Pendulum-v1"]
+    random_return, behaviour_return = EMBEDDED_BEHAVIOUR_RETURNS[dataset_id]
+    threshold = (random_return + behaviour_return) / 2
+    env = gym.make("Pendulum-v1")
+    model = MoDAP(
+        "MlpGruPolicy",
+        env,
+        dataset=dataset_id,
+        n_models=3,
+        n_init_models=4,
+        rollout_batch_size=2000,
+        rollout_freq=250,
+        batch_size=128,
+        real_ratio=0.1,
+        model_update_steps=10,
+        diversity_batch_size=128,
+        policy_kwargs=dict(net_arch=[64, 64], gru_hidden_size=16),
+        dynamics_kwargs=dict(net_arch=[64, 64], max_epochs=30),
+        seed=0,
+    )
+    untrained, _ = evaluate_policy(model, env, n_eval_episodes=10, deterministic=True)
+    assert untrained < threshold, "the threshold must separate a learner that does not learn"
+    model.learn(4000)
+    mean_return, _ = evaluate_policy(model, env, n_eval_episodes=10, deterministic=True)
+    assert mean_return >= threshold, f"return {mean_return:.0f} below the midpoint {threshold:.0f}"
+
+
+def test_diversity_regularizer_makes_models_identifiable():
+    """With the MI regulariser, each model's rollouts identify it far more often, at little cost in data fit."""
+    # observation noise gives the models wide predictive distributions, so frozen models are hard to tell apart
+    noisy = make_pendulum_dataset(noise=0.1, source=EMBEDDED_DATASETS["Pendulum-v1"])
+    results = {}
+    for regularizer in ("mi", None):
+        model = MoDAP(
+            "MlpGruPolicy",
+            "Pendulum-v1",
+            dataset=noisy,
+            n_models=3,
+            n_init_models=4,
+            rollout_batch_size=1000,
+            rollout_freq=100,
+            batch_size=128,
+            diversity_regularizer=regularizer,
+            diversity_coef=0.3,
+            model_update_steps=20,
+            diversity_batch_size=128,
+            policy_kwargs=dict(net_arch=[64, 64], gru_hidden_size=16),
+            dynamics_kwargs=dict(net_arch=[64, 64], max_epochs=30),
+            seed=0,
+        )
+        model.pretrain_dynamics()
+        holdout = model.dynamics.holdout_indices
+        nll_before = model.dynamics.evaluate_nll(model.offline_data, holdout)
+        model.learn(601)
+        nll_after = model.dynamics.evaluate_nll(model.offline_data, holdout)
+        results[regularizer] = (model.dynamics_stats["posterior_accuracy"], nll_before, nll_after)
+    accuracy_mi, nll_before, nll_after = results["mi"]
+    accuracy_off = results[None][0]
+    assert accuracy_mi > accuracy_off + 0.15, results
+    assert abs(nll_after - nll_before) <= 0.1 * abs(nll_before), results
+
+
+@pytest.mark.skipif(not th.cuda.is_available(), reason="needs CUDA")
+def test_cuda(dataset):
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, device="cuda", **TINY)
+    model.learn(20)
+    assert next(model.policy.parameters()).is_cuda and model.dynamics.device.type == "cuda"
+    assert rollout_actions(model).shape == (15, 1)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    pytest.main([os.path.abspath(__file__), "-v"])
