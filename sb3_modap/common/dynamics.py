@@ -70,6 +70,20 @@ class DynamicsEnsemble(nn.Module):
     :param device: torch device (``"auto"`` picks CUDA when available)
     """
 
+    input_mean: th.Tensor
+    input_std: th.Tensor
+    target_mean: th.Tensor
+    target_std: th.Tensor
+    obs_low: th.Tensor
+    obs_high: th.Tensor
+    reward_low: th.Tensor
+    reward_high: th.Tensor
+    elite_indices: th.Tensor
+    holdout_mse: th.Tensor
+    fitted: th.Tensor
+    hidden_layers: nn.ModuleList
+    output_layer: EnsembleLinear
+
     def __init__(
         self,
         obs_dim: int,
@@ -242,16 +256,19 @@ class DynamicsEnsemble(nn.Module):
         """Fit the input/target normalisers and the clipping ranges to the data."""
         inputs = np.concatenate([data.observations, data.actions], axis=1)
         targets = np.concatenate([data.next_observations - data.observations, data.rewards[:, None]], axis=1)
-        to = dict(device=self.device, dtype=th.float32)
-        self.input_mean.copy_(th.as_tensor(inputs.mean(0), **to))
-        self.input_std.copy_(th.as_tensor(np.maximum(inputs.std(0), 1e-6), **to))
-        self.target_mean.copy_(th.as_tensor(targets.mean(0), **to))
-        self.target_std.copy_(th.as_tensor(np.maximum(targets.std(0), 1e-6), **to))
+
+        def to(x: np.ndarray) -> th.Tensor:
+            return th.as_tensor(x, device=self.device, dtype=th.float32)
+
+        self.input_mean.copy_(to(inputs.mean(0)))
+        self.input_std.copy_(to(np.maximum(inputs.std(0), 1e-6)))
+        self.target_mean.copy_(to(targets.mean(0)))
+        self.target_std.copy_(to(np.maximum(targets.std(0), 1e-6)))
         all_obs = np.concatenate([data.observations, data.next_observations])
-        self.obs_low.copy_(th.as_tensor(all_obs.min(0), **to))
-        self.obs_high.copy_(th.as_tensor(all_obs.max(0), **to))
-        self.reward_low.copy_(th.as_tensor(data.rewards.min(), **to))
-        self.reward_high.copy_(th.as_tensor(data.rewards.max(), **to))
+        self.obs_low.copy_(to(all_obs.min(0)))
+        self.obs_high.copy_(to(all_obs.max(0)))
+        self.reward_low.copy_(to(data.rewards.min()))
+        self.reward_high.copy_(to(data.rewards.max()))
 
     def _tensors(self, data: OfflineData, index: np.ndarray) -> tuple[th.Tensor, ...]:
         return tuple(
@@ -314,7 +331,8 @@ class DynamicsEnsemble(nn.Module):
             losses = []
             for start in range(0, n_train, self.batch_size):
                 idx = order[:, start : start + self.batch_size]
-                loss = self.nll_loss(*(t[idx] for t in train), members="all")
+                obs, actions, next_obs, rewards = (t[idx] for t in train)
+                loss = self.nll_loss(obs, actions, next_obs, rewards, members="all")
                 self.optimizer.zero_grad()
                 loss.backward()
                 self.optimizer.step()

@@ -38,7 +38,7 @@ from sb3_modap.common.dynamics import DynamicsEnsemble
 from sb3_modap.common.rollout import SegmentBuffer, model_rollout
 from sb3_modap.common.termination import TerminationFn, get_termination_fn
 from sb3_modap.common.type_aliases import SegmentSamples
-from sb3_modap.modap.policies import MlpGruPolicy
+from sb3_modap.modap.policies import MlpGruPolicy, RecurrentActor, RecurrentCritic
 
 SelfMoDAP = TypeVar("SelfMoDAP", bound="MoDAP")
 
@@ -128,6 +128,9 @@ class MoDAP(OffPolicyAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpGruPolicy": MlpGruPolicy}
     policy: MlpGruPolicy
+    actor: RecurrentActor
+    critic: RecurrentCritic
+    critic_target: RecurrentCritic
     dynamics: DynamicsEnsemble
 
     def __init__(
@@ -351,11 +354,12 @@ class MoDAP(OffPolicyAlgorithm):
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         assert self.observation_space is not None and self.action_space is not None
-        self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs)
-        self.policy = self.policy.to(self.device)
+        self.policy = self.policy_class(  # type: ignore[assignment]
+            self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs
+        ).to(self.device)
         self._create_aliases()
         if self.target_entropy == "auto":
-            self.target_entropy = float(-np.prod(self.action_space.shape).astype(np.float32))
+            self.target_entropy = -float(np.prod(self.action_space.shape or ()))
         else:
             self.target_entropy = float(self.target_entropy)
         if isinstance(self.ent_coef, str) and self.ent_coef.startswith("auto"):
@@ -371,8 +375,8 @@ class MoDAP(OffPolicyAlgorithm):
         self._termination: TerminationFn = get_termination_fn(self.env_id, self.termination_fn)
 
     def _setup_dynamics(self) -> None:
-        obs_dim = int(np.prod(self.observation_space.shape))  # type: ignore[union-attr]
-        action_dim = int(np.prod(self.action_space.shape))  # type: ignore[union-attr]
+        assert self.observation_space is not None and self.action_space is not None
+        obs_dim, action_dim = int(np.prod(self.observation_space.shape or ())), int(np.prod(self.action_space.shape or ()))
         pretrained = getattr(self, "_pretrained_dynamics", None)
         if pretrained is not None:
             if (pretrained.obs_dim, pretrained.action_dim) != (obs_dim, action_dim):
@@ -436,7 +440,7 @@ class MoDAP(OffPolicyAlgorithm):
         :param batch_size: segments per minibatch
         """
         self.policy.set_training_mode(True)
-        optimizers = [self.actor.optimizer, self.critic.optimizer]
+        optimizers: list[th.optim.Optimizer] = [self.actor.optimizer, self.critic.optimizer]
         if self.ent_coef_optimizer is not None:
             optimizers.append(self.ent_coef_optimizer)
         self._update_learning_rate(optimizers)

@@ -58,6 +58,8 @@ class RecurrentActor(nn.Module):
     """
 
     optimizer: th.optim.Optimizer
+    encoder: GruEncoder
+    actor: Actor
 
     def __init__(self, encoder: GruEncoder, actor: Actor):
         super().__init__()
@@ -90,6 +92,8 @@ class RecurrentCritic(nn.Module):
     """
 
     optimizer: th.optim.Optimizer
+    encoder: GruEncoder
+    critic: ContinuousCritic
 
     def __init__(self, encoder: GruEncoder, critic: ContinuousCritic):
         super().__init__()
@@ -171,7 +175,7 @@ class MlpGruPolicy(BasePolicy):
         space = _augmented_space(self.observation_space, self.gru_hidden_size)  # type: ignore[arg-type]
         actor = Actor(
             space,
-            self.action_space,
+            self.action_space,  # type: ignore[arg-type]
             net_arch=self._actor_arch,
             features_extractor=FlattenExtractor(space),
             features_dim=space.shape[0],
@@ -186,7 +190,7 @@ class MlpGruPolicy(BasePolicy):
         space = _augmented_space(self.observation_space, self.gru_hidden_size)  # type: ignore[arg-type]
         critic = ContinuousCritic(
             space,
-            self.action_space,
+            self.action_space,  # type: ignore[arg-type]
             net_arch=self._critic_arch,
             features_extractor=FlattenExtractor(space),
             features_dim=space.shape[0],
@@ -304,7 +308,7 @@ class MlpGruPolicy(BasePolicy):
             scaled_action, hidden = self.actor.step(obs_tensor, previous, hidden, deterministic)
         scaled = scaled_action.cpu().numpy()
         next_state = (hidden.cpu().numpy()[None], scaled.astype(np.float32))
-        actions = self.unscale_action(scaled).reshape((-1, *self.action_space.shape))  # type: ignore[misc]
+        actions = self.unscale_action(scaled).reshape((-1, *(self.action_space.shape or ())))
         if not vectorized_env:
             actions = actions.squeeze(axis=0)
         return actions, next_state
