@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import socket
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -67,18 +68,29 @@ def _local_dataset_ids() -> list[str]:
         return []
 
 
+def _downloads_disabled() -> bool:
+    return bool(os.environ.get("SB3_MODAP_OFFLINE")) or os.environ.get("HF_HUB_OFFLINE") == "1"
+
+
 def _remote_reachable(timeout: float) -> bool:
-    if os.environ.get("SB3_MODAP_OFFLINE") or os.environ.get("HF_HUB_OFFLINE") == "1":
-        return False
     remote = os.environ.get("MINARI_REMOTE", "hf://farama-minari")
     host = _REMOTE_HOSTS.get(remote.split("://")[0])
     if host is None:  # an unknown remote: let Minari try
         return True
-    try:
-        with socket.create_connection((host, 443), timeout=timeout):
-            return True
-    except OSError:
-        return False
+    reachable: list[bool] = []
+
+    def probe() -> None:
+        try:
+            with socket.create_connection((host, 443), timeout=timeout):
+                reachable.append(True)
+        except OSError:
+            pass
+
+    # in a thread: the socket timeout does not bound the DNS lookup
+    thread = threading.Thread(target=probe, daemon=True)
+    thread.start()
+    thread.join(timeout)
+    return bool(reachable)
 
 
 def _not_found_message(dataset_id: str, reason: str) -> str:
@@ -125,6 +137,10 @@ def resolve_dataset(dataset: str | minari.MinariDataset, download: bool = True, 
             raise DatasetError(f"Minari dataset '{dataset}' exists locally but could not be loaded: {exc}") from exc
     if not download:
         raise DatasetNotFoundError(_not_found_message(dataset, "is not in the local Minari store"))
+    if _downloads_disabled():
+        raise DatasetNotFoundError(
+            _not_found_message(dataset, "is not in the local Minari store (downloads are disabled by SB3_MODAP_OFFLINE/HF_HUB_OFFLINE)")
+        )
     if not _remote_reachable(timeout):
         raise DatasetNotFoundError(
             _not_found_message(

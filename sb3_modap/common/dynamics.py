@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import itertools
 import math
+import os
 from typing import Any
 
 import numpy as np
@@ -437,6 +438,8 @@ class DynamicsEnsemble(nn.Module):
     @classmethod
     def load(cls, path: str, device: th.device | str = "auto") -> DynamicsEnsemble:
         """Load an ensemble written by :meth:`save`."""
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"No dynamics ensemble at '{path}'")
         try:
             saved = th.load(path, map_location="cpu", weights_only=True)
             kwargs = dict(saved["kwargs"])

@@ -75,6 +75,7 @@ def model_rollout(
     obs_margin: float = 0.1,
     uncertainty_penalty: float = 0.0,
     generator: th.Generator | None = None,
+    chunk_size: int | None = None,
 ) -> tuple[SegmentSamples, dict[str, float]]:
     """
     Roll the current actor out for ``rollout_length`` steps in the elite models, from all start states at once.
@@ -94,8 +95,43 @@ def model_rollout(
     :param obs_margin: widening of the clipping range, as a fraction of the data range
     :param uncertainty_penalty: MAPLE/MOPO reward penalty coefficient
     :param generator: torch generator for reproducible sampling
+    :param chunk_size: starts rolled out together (``None``: 4096 on CPU, where large activations are slower than
+        chunks that stay in cache, all at once on GPU)
     :return: the segments and statistics (``reward_mean``, ``termination_rate``, ``uncertainty_mean``)
     """
+    n = len(start.previous_actions)
+    if chunk_size is None:
+        chunk_size = 4096 if start.previous_actions.device.type == "cpu" else n
+    chunks, uncertainties = [], []
+    for first in range(0, n, max(chunk_size, 1)):
+        part = SegmentSamples(*(field[first : first + chunk_size] for field in start))
+        segments, uncertainty = _rollout_chunk(
+            policy, dynamics, part, rollout_length, termination_fn, obs_margin, uncertainty_penalty, generator
+        )
+        chunks.append(segments)
+        uncertainties.append(uncertainty)
+    segments = SegmentSamples(*(th.cat(fields, dim=0) for fields in zip(*chunks))) if len(chunks) > 1 else chunks[0]
+    valid = segments.masks.sum()
+    stats = {
+        "reward_mean": float((segments.rewards * segments.masks).sum() / valid),
+        "termination_rate": float(segments.terminations.sum() / valid),
+    }
+    if uncertainty_penalty > 0:
+        stats["uncertainty_mean"] = float(th.cat(uncertainties).mean())
+    return segments, stats
+
+
+def _rollout_chunk(
+    policy: MlpGruPolicy,
+    dynamics: DynamicsEnsemble,
+    start: SegmentSamples,
+    rollout_length: int,
+    termination_fn: TerminationFn,
+    obs_margin: float,
+    uncertainty_penalty: float,
+    generator: th.Generator | None,
+) -> tuple[SegmentSamples, th.Tensor]:
+    """:func:`model_rollout` on one chunk of starts; returns the segments and the per-step uncertainties."""
     obs = start.observations[:, 0]
     n, device = len(obs), obs.device
     width = dynamics.obs_high - dynamics.obs_low
@@ -137,11 +173,4 @@ def model_rollout(
         actor_hidden=start.actor_hidden,
         critic_hidden=start.critic_hidden,
     )
-    valid = segments.masks.sum()
-    stats = {
-        "reward_mean": float((segments.rewards * segments.masks).sum() / valid),
-        "termination_rate": float(segments.terminations.sum() / valid),
-    }
-    if uncertainties:
-        stats["uncertainty_mean"] = float(th.stack(uncertainties).mean())
-    return segments, stats
+    return segments, th.stack(uncertainties) if uncertainties else th.zeros(0, device=device)
