@@ -300,7 +300,12 @@ def bench_rollout(data: OfflineData, device: th.device, n_starts: int, rollout_l
 
         return run
 
-    batched = seeded(lambda g: model_rollout(policy, ensemble, start, rollout_length, termination_fn, generator=g)[0])
+    # all starts in one pass: the same draws as the loop below
+    batched = seeded(
+        lambda g: model_rollout(policy, ensemble, start, rollout_length, termination_fn, generator=g, chunk_size=n_starts)[0]
+    )
+    # the default: on CPU, chunks of 4096 starts
+    chunked = seeded(lambda g: model_rollout(policy, ensemble, start, rollout_length, termination_fn, generator=g)[0])
     looped = seeded(lambda g: looped_model_rollout(policy, ensemble, mlps, start, rollout_length, termination_fn, generator=g))
 
     def actor_only() -> None:
@@ -309,7 +314,9 @@ def bench_rollout(data: OfflineData, device: th.device, n_starts: int, rollout_l
             for _ in range(rollout_length):
                 previous, hidden = policy.actor.step(x, previous, hidden)
 
-    all_times, outputs = timed_interleaved({"batched": batched, "looped": looped, "actor_only": actor_only}, device, repeats)
+    all_times, outputs = timed_interleaved(
+        {"batched": batched, "chunked": chunked, "looped": looped, "actor_only": actor_only}, device, repeats
+    )
     # same weights, same draws: same segments (up to float rounding in the matmuls)
     a, b = outputs["batched"], outputs["looped"]
     agreement = {
@@ -368,6 +375,10 @@ def markdown(results: dict[str, Any]) -> str:
         f"({roll['batched']['s_per_rollout']:.2f} s/rollout) | {roll['looped']['transitions_per_s']:,.0f} "
         f"({roll['looped']['s_per_rollout']:.2f} s/rollout) "
         f"| {roll['batched']['transitions_per_s'] / roll['looped']['transitions_per_s']:.2f}x |",
+        f"| model rollouts as `model_rollout` runs them by default (chunks of 4096 starts on CPU, one pass on GPU) "
+        f"| {roll['chunked']['transitions_per_s']:,.0f} ({roll['chunked']['s_per_rollout']:.2f} s/rollout) "
+        f"| {roll['looped']['transitions_per_s']:,.0f} ({roll['looped']['s_per_rollout']:.2f} s/rollout) "
+        f"| {roll['chunked']['transitions_per_s'] / roll['looped']['transitions_per_s']:.2f}x |",
         "",
         f"- `DynamicsEnsemble.fit`, one epoch end to end (holdout evaluation included): {fit['samples_per_s']:,.0f} "
         f"samples/s ({fit['n_train']:,} training transitions in {fit['times_s'][0]:.1f} s).",

@@ -72,7 +72,13 @@ def main() -> None:
         for seed in args.seeds:
             th.manual_seed(seed)
             model = MoDAP(
-                "MlpGruPolicy", env, dataset=args.dataset, dynamics=ensemble, diversity_regularizer=regularizer, seed=seed, **common
+                "MlpGruPolicy",
+                env,
+                dataset=args.dataset,
+                dynamics=ensemble,
+                diversity_regularizer=regularizer,
+                seed=seed,
+                **common,
             )
             start = time.time()
             model.learn(args.steps, log_interval=0)
@@ -101,9 +107,8 @@ def main() -> None:
     for r in rows:
         score = "n/a" if r["normalized_score"] is None else f"{r['normalized_score']:.1f}"
         acc = "n/a" if r["posterior_accuracy"] is None else f"{r['posterior_accuracy']:.2f}"
-        lines.append(
-            f"| {r['method']} | {r['seed']} | {r['mean_return']:.1f} | {score} | {acc} | {r['wall_s']:.0f} | {r['updates_per_s']:.1f} |"
-        )
+        timing = f"{r['wall_s']:.0f} | {r['updates_per_s']:.1f}"
+        lines.append(f"| {r['method']} | {r['seed']} | {r['mean_return']:.1f} | {score} | {acc} | {timing} |")
     table = "\n".join(lines)
     print(table)
     os.makedirs(os.path.dirname(args.output), exist_ok=True)

@@ -16,6 +16,7 @@ from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_modap import DiversityRegularizer, MlpGruPolicy, MoDAP
 from sb3_modap.common.data import DatasetError
@@ -202,6 +203,16 @@ def test_save_load_roundtrip(dataset, tmp_path, with_env):
     assert any(not th.equal(a, b) for a, b in zip(before, params_of(loaded)))
 
 
+def test_load_with_another_dataset(dataset, tmp_path):
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **TINY)
+    model.save(tmp_path / "modap.zip")
+    other = make_pendulum_dataset(n_episodes=2)
+    loaded = MoDAP.load(tmp_path / "modap.zip", dataset=other.spec.dataset_id)
+    assert loaded.offline_data is None and loaded.dataset_id == other.spec.dataset_id
+    loaded.learn(20)
+    assert loaded.offline_data is not None and loaded.offline_data.n_transitions == 100
+
+
 def test_policy_save_load_alone(dataset, tmp_path):
     model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **TINY)
     model.policy.save(tmp_path / "policy.pth")
@@ -291,6 +302,8 @@ def test_input_errors(dataset, tmp_path):
         MoDAP("MlpGruPolicy", "Pendulum-v1", dataset="test/does-not-exist-v0", **TINY)
     with pytest.raises(DatasetError, match="observation space"):
         MoDAP("MlpGruPolicy", "MountainCarContinuous-v0", dataset=dataset, **TINY)
+    with pytest.raises(ValueError, match="VecNormalize"):
+        MoDAP("MlpGruPolicy", VecNormalize(make_vec_env("Pendulum-v1")), dataset=dataset, **TINY)
     corrupt = tmp_path / "corrupt.zip"
     corrupt.write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="MoDAP"):

@@ -139,7 +139,9 @@ def resolve_dataset(dataset: str | minari.MinariDataset, download: bool = True, 
         raise DatasetNotFoundError(_not_found_message(dataset, "is not in the local Minari store"))
     if _downloads_disabled():
         raise DatasetNotFoundError(
-            _not_found_message(dataset, "is not in the local Minari store (downloads are disabled by SB3_MODAP_OFFLINE/HF_HUB_OFFLINE)")
+            _not_found_message(
+                dataset, "is not in the local Minari store (downloads are disabled by SB3_MODAP_OFFLINE/HF_HUB_OFFLINE)"
+            )
         )
     if not _remote_reachable(timeout):
         raise DatasetNotFoundError(

@@ -21,7 +21,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import polyak_update
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from sb3_modap.common.data import (
     DatasetError,
@@ -689,16 +689,25 @@ class MoDAP(OffPolicyAlgorithm):
         :param custom_objects: objects replacing saved ones, as in SB3
         :param print_system_info: print the system info of the saving and loading machines
         :param force_reset: reset the env before training (SB3)
+        :param kwargs: attributes to set on the loaded model, as in SB3; ``dataset=`` (an id or a ``MinariDataset``)
+            replaces the saved dataset for further training
         :return: the model
         """
+        dataset = kwargs.pop("dataset", None)
         try:
-            return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+            model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         except FileNotFoundError:
             raise
         except Exception as exc:
             raise ValueError(
                 f"Could not load a MoDAP model from {path!r}: {exc}. Is it a zip written by MoDAP.save()?"
             ) from exc
+        if isinstance(dataset, minari.MinariDataset):
+            model.set_dataset(dataset)
+        elif dataset is not None:
+            # an id is resolved at the next learn(): loading touches no data
+            model.dataset_id, model.offline_data, model._real = dataset, None, None
+        return model
 
     def _excluded_save_params(self) -> list[str]:
         return [
@@ -737,6 +746,11 @@ def _masked_mean(values: th.Tensor, mask: th.Tensor) -> th.Tensor:
 def _check_action_space(env: GymEnv | str | None) -> None:
     if env is None:
         return
+    if isinstance(env, VecNormalize) and env.norm_obs:
+        raise ValueError(
+            "The env normalises observations (VecNormalize with norm_obs=True) but the dataset holds raw ones: "
+            "the policy would act on observations it never saw. Use VecNormalize(..., norm_obs=False) or no VecNormalize."
+        )
     if isinstance(env, str):
         try:
             space = gym.spec(env).make().action_space

@@ -1,0 +1,224 @@
+"""The RL Zoo integration: ``python -m sb3_modap.train|enjoy|record_video``, the configs and ``--optimize``."""
+
+import argparse
+import importlib.util
+import inspect
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import optuna
+import pytest
+import rl_zoo3
+import yaml
+from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
+
+from sb3_modap import MoDAP
+from sb3_modap.common.embedded import EMBEDDED_DATASETS
+from sb3_modap.zoo import (
+    ModapExperimentManager,
+    conf_file,
+    convert_modap_params,
+    default_conf_file,
+    register,
+    sample_modap_params,
+    with_defaults,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV_ID = "Pendulum-v1"
+# Overrides that make the README's main job take seconds; -n and --eval-freq count gradient steps.
+TINY = [
+    "--seed",
+    "0",
+    "--eval-episodes",
+    "1",
+    "-params",
+    "rollout_batch_size:256",
+    "rollout_freq:50",
+    "batch_size:32",
+    "diversity_batch_size:64",
+    "model_update_steps:2",
+    "policy_kwargs:dict(net_arch=[32], gru_hidden_size=8)",
+    "dynamics_kwargs:dict(net_arch=[32], max_epochs=2)",
+]
+# rl_zoo3's keys that do not reach the constructor
+ZOO_KEYS = {"n_timesteps", "normalize", "n_envs", "env_wrapper", "callback", "frame_stack", "env_kwargs", "policy"}
+
+
+def run_module(module: str, *args: str, cwd: Path, timeout: float = 300) -> str:
+    """Run ``python -m module args`` in ``cwd`` (inheriting the suite's private MINARI_DATASETS_PATH) and return stdout."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", MPLBACKEND="Agg")
+    result = subprocess.run(
+        [sys.executable, "-m", module, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
+    )
+    assert result.returncode == 0, f"{module} {' '.join(args)} failed:\n{result.stdout[-4000:]}\n{result.stderr[-4000:]}"
+    return result.stdout
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> argparse.Namespace:
+    """The README's main job, with tiny overrides: trains on the embedded default and saves under logs/."""
+    workdir = tmp_path_factory.mktemp("zoo")
+    stdout = run_module(
+        "sb3_modap.train",
+        *("--algo", "modap", "--env", ENV_ID, "-f", "logs", "-n", "100", "--eval-freq", "50", *TINY),
+        cwd=workdir,
+    )
+    return argparse.Namespace(workdir=workdir, stdout=stdout, run_dir=workdir / "logs" / "modap" / f"{ENV_ID}_1")
+
+
+def test_train_saves_zip_under_logs(trained):
+    assert (trained.run_dir / f"{ENV_ID}.zip").is_file()
+    assert (trained.run_dir / "best_model.zip").is_file()
+    with open(trained.run_dir / ENV_ID / "config.yml") as file:
+        config = yaml.load(file, Loader=yaml.UnsafeLoader)
+    # the default conf file was used, and dynamics_kwargs reached the constructor as a dict
+    assert config["dataset"] == EMBEDDED_DATASETS[ENV_ID]
+    assert config["dynamics_kwargs"] == {"net_arch": [32], "max_epochs": 2}
+    model = MoDAP.load(trained.run_dir / f"{ENV_ID}.zip")
+    assert model.dataset_id == EMBEDDED_DATASETS[ENV_ID]
+    assert model.dynamics.net_arch == [32]
+    assert model.num_timesteps == 100
+
+
+def test_eval_prints_normalized_score_next_to_return(trained):
+    # EvalCallback dumps through model.logger, which adds eval/normalized_score next to eval/mean_reward
+    rewards = [float(value) for value in re.findall(r"episode_reward=(-?[\d.]+)", trained.stdout)]
+    scores = [float(value) for value in re.findall(r"\|\s+normalized_score\s+\|\s+(\S+)\s+\|", trained.stdout)]
+    assert len(rewards) == len(scores) == 2, trained.stdout[-3000:]
+    model = MoDAP.load(trained.run_dir / f"{ENV_ID}.zip")
+    for reward, score in zip(rewards, scores, strict=True):
+        assert score == pytest.approx(model.normalized_score(reward), rel=1e-2, abs=0.1)
+
+
+def test_enjoy_replays_and_prints_return(trained):
+    stdout = run_module(
+        "sb3_modap.enjoy",
+        *("--algo", "modap", "--env", ENV_ID, "-f", "logs", "--exp-id", "1", "--no-render", "-n", "200"),
+        cwd=trained.workdir,
+    )
+    returns = [float(value) for value in re.findall(r"Episode Reward: (-?[\d.]+)", stdout)]
+    assert len(returns) == 1, stdout[-2000:]
+    assert -2000.0 < returns[0] <= 0.0
+    assert "Mean reward" in stdout
+
+
+def test_enjoy_defaults_to_modap_and_logs(trained):
+    stdout = run_module(
+        "sb3_modap.enjoy", "--env", ENV_ID, "--exp-id", "1", "--no-render", "-n", "10", "--load-best", cwd=trained.workdir
+    )
+    assert "best_model.zip" in stdout
+
+
+def test_continue_training(trained):
+    zip_path = trained.run_dir / f"{ENV_ID}.zip"
+    run_module(
+        "sb3_modap.train",
+        *("--algo", "modap", "--env", ENV_ID, "-f", "logs", "-n", "60", "--eval-freq", "-1", "-i", str(zip_path), *TINY),
+        cwd=trained.workdir,
+    )
+    assert MoDAP.load(trained.workdir / "logs" / "modap" / f"{ENV_ID}_2" / f"{ENV_ID}.zip").num_timesteps == 60
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("pygame") is None or importlib.util.find_spec("moviepy") is None,
+    reason="recording Pendulum-v1 needs pygame and moviepy",
+)
+def test_record_video(trained):
+    run_module(
+        "sb3_modap.record_video",
+        *("--algo", "modap", "--env", ENV_ID, "-f", "logs", "--exp-id", "1", "-n", "20", "-o", "videos"),
+        cwd=trained.workdir,
+    )
+    assert list((trained.workdir / "videos").glob("*.mp4"))
+
+
+def test_optimize_with_sqlite_storage(tmp_path):
+    storage = f"sqlite:///{tmp_path / 'study.db'}"
+    run_module(
+        "sb3_modap.train",
+        *("--algo", "modap", "--env", ENV_ID, "-f", "logs", "-n", "60", "-optimize", "--n-trials", "2"),
+        *("--n-evaluations", "1", "--storage", storage, "--study-name", "modap-test", "--sampler", "random"),
+        *("--pruner", "none", "--no-optim-plots", "--verbose", "0", *TINY),
+        cwd=tmp_path,
+    )
+    study = optuna.load_study(study_name="modap-test", storage=storage)
+    assert len(study.trials) == 2
+    assert all(trial.state == optuna.trial.TrialState.COMPLETE for trial in study.trials)
+    for trial in study.trials:
+        assert set(trial.params) == {"diversity_coef", "rollout_length", "real_ratio", "learning_rate", "n_models"}
+        assert trial.user_attrs["n_init_models"] >= trial.params["n_models"]
+
+
+def test_registration():
+    register()
+    assert rl_zoo3.ALGOS["modap"] is MoDAP
+    assert HYPERPARAMS_SAMPLER["modap"] is sample_modap_params
+    assert HYPERPARAMS_CONVERTER["modap"] is convert_modap_params
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_sampler(seed):
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=seed))
+    trial = study.ask()
+    params = sample_modap_params(trial, n_actions=1, n_envs=1, additional_args={})
+    assert 0.1 <= params["diversity_coef"] <= 10.0
+    assert params["rollout_length"] >= 1
+    assert 0.0 <= params["real_ratio"] <= 1.0
+    assert 1e-5 <= params["learning_rate"] <= 1e-3
+    assert 0 < params["n_models"] <= params["n_init_models"]
+    assert set(params) <= set(inspect.signature(MoDAP).parameters)
+    # --trial-id rebuilds the same keyword arguments from trial.params
+    assert convert_modap_params(trial.params) == params
+
+
+@pytest.mark.parametrize("name", ["modap.yml", "modap_low_data.yml"])
+def test_configs(name):
+    path = conf_file(name)
+    assert path == ROOT / "zoo_configs" / name
+    with open(path) as file:
+        configs = yaml.safe_load(file)
+    assert {ENV_ID, "Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"} <= set(configs)
+    constructor = set(inspect.signature(MoDAP).parameters)
+    for env_id, config in configs.items():
+        assert set(config) - ZOO_KEYS <= constructor, env_id
+        assert config["policy"] == "MlpGruPolicy"
+        assert config["normalize"] is False
+        assert isinstance(config["policy_kwargs"], dict) and isinstance(config["dynamics_kwargs"], dict)
+        assert 0 < config["n_models"] <= config["n_init_models"]
+    assert configs[ENV_ID]["dataset"] == EMBEDDED_DATASETS[ENV_ID]
+    n_models, n_init_models = (5, 7) if name == "modap.yml" else (10, 15)
+    for env_id in ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"):
+        config = configs[env_id]
+        assert (config["n_models"], config["n_init_models"]) == (n_models, n_init_models)
+        assert (config["rollout_length"], config["real_ratio"], config["rollout_batch_size"]) == (5, 0.05, 50_000)
+        assert config["policy_kwargs"] == {"net_arch": [256, 256], "gru_hidden_size": 128}
+        assert config["dynamics_kwargs"]["net_arch"] == [200] * 4
+        assert int(config["n_timesteps"]) == 1_000_000
+        if name == "modap.yml":
+            assert config["dataset"] == f"mujoco/{env_id.split('-')[0].lower()}/medium-v0"
+
+
+def test_with_defaults():
+    default = str(default_conf_file())
+    assert with_defaults(["--env", ENV_ID], "train") == ["--algo", "modap", "--conf-file", default, "--env", ENV_ID]
+    # flags the user gives are kept, and win
+    assert with_defaults(["--algo", "modap", "-conf", "my.yml"], "train") == ["--algo", "modap", "-conf", "my.yml"]
+    assert with_defaults(["--conf-file=my.yml"], "train") == ["--algo", "modap", "--conf-file=my.yml"]
+    # another algorithm keeps rl_zoo3's own defaults
+    assert with_defaults(["--algo", "sac"], "train") == ["--algo", "sac"]
+    # a bare name of a packaged config
+    argv = with_defaults(["-conf", "modap_low_data.yml"], "train")
+    assert argv[-2:] == ["--conf-file", str(conf_file("modap_low_data.yml"))]
+    assert with_defaults(["--env", ENV_ID], "enjoy") == ["--algo", "modap", "--folder", "logs", "--env", ENV_ID]
+    assert with_defaults(["-f", "runs"], "record_video") == ["--algo", "modap", "-f", "runs"]
+
+
+def test_normalize_is_refused(tmp_path):
+    manager = ModapExperimentManager(argparse.Namespace(), "modap", ENV_ID, str(tmp_path))
+    with pytest.raises(ValueError, match="normalize must be False"):
+        manager._preprocess_normalization({"normalize": True})
+    assert manager._preprocess_normalization({"normalize": False}) == {}

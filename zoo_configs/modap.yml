@@ -1,0 +1,105 @@
+# MoDAP hyperparameters for `python -m sb3_modap.train` (rl_zoo3 format), keyed by Gymnasium env id.
+# n_timesteps counts policy gradient steps (training is offline); `dataset` is the Minari dataset id.
+# Switch dataset from the command line:  -params dataset:"'mujoco/hopper/expert-v0'"
+# `normalize` must stay False: the datasets hold raw observations.
+
+# The embedded default: a small dataset shipped with sb3-modap; small, fast settings (a few minutes on 2 CPU cores).
+Pendulum-v1:
+  n_timesteps: 5000
+  policy: MlpGruPolicy
+  dataset: sb3-modap/pendulum/medium-v0
+  normalize: False
+  learning_rate: 0.001
+  batch_size: 128
+  n_init_models: 7
+  n_models: 5
+  rollout_length: 5
+  rollout_batch_size: 2000
+  rollout_freq: 250
+  real_ratio: 0.05
+  diversity_regularizer: mi
+  diversity_coef: 1.0
+  diversity_batch_size: 256
+  model_update_steps: 10
+  policy_kwargs:
+    net_arch: [64, 64]
+    gru_hidden_size: 32
+  dynamics_kwargs:
+    net_arch: [64, 64]
+    max_epochs: 30
+
+# D4RL-style Minari datasets, with the paper's settings (5 of 7 models, k = 5, real ratio 0.05).
+Hopper-v5:
+  n_timesteps: !!float 1e6
+  policy: MlpGruPolicy
+  dataset: mujoco/hopper/medium-v0
+  normalize: False
+  learning_rate: !!float 3e-4
+  batch_size: 256
+  gamma: 0.99
+  tau: 0.005
+  n_init_models: 7
+  n_models: 5
+  rollout_length: 5
+  rollout_batch_size: 50000
+  rollout_freq: 1000
+  real_ratio: 0.05
+  diversity_regularizer: mi
+  diversity_coef: 1.0
+  model_update_steps: 50
+  policy_kwargs:
+    net_arch: [256, 256]
+    gru_hidden_size: 128
+  dynamics_kwargs:
+    net_arch: [200, 200, 200, 200]
+    max_epochs: null
+
+HalfCheetah-v5:
+  n_timesteps: !!float 1e6
+  policy: MlpGruPolicy
+  dataset: mujoco/halfcheetah/medium-v0
+  normalize: False
+  learning_rate: !!float 3e-4
+  batch_size: 256
+  gamma: 0.99
+  tau: 0.005
+  n_init_models: 7
+  n_models: 5
+  rollout_length: 5
+  rollout_batch_size: 50000
+  rollout_freq: 1000
+  real_ratio: 0.05
+  diversity_regularizer: mi
+  diversity_coef: 1.0
+  model_update_steps: 50
+  policy_kwargs:
+    net_arch: [256, 256]
+    gru_hidden_size: 128
+  dynamics_kwargs:
+    net_arch: [200, 200, 200, 200]
+    max_epochs: null
+
+Walker2d-v5:
+  n_timesteps: !!float 1e6
+  policy: MlpGruPolicy
+  dataset: mujoco/walker2d/medium-v0
+  normalize: False
+  learning_rate: !!float 3e-4
+  batch_size: 256
+  gamma: 0.99
+  tau: 0.005
+  n_init_models: 7
+  n_models: 5
+  rollout_length: 5
+  rollout_batch_size: 50000
+  rollout_freq: 1000
+  real_ratio: 0.05
+  diversity_regularizer: mi
+  diversity_coef: 1.0
+  model_update_steps: 50
+  policy_kwargs:
+    net_arch: [256, 256]
+    gru_hidden_size: 128
+  dynamics_kwargs:
+    net_arch: [200, 200, 200, 200]
+    max_epochs: null
