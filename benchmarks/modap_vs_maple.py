@@ -43,6 +43,9 @@ def main() -> None:
     parser.add_argument("--gru-hidden-size", type=int, default=64)
     parser.add_argument("--dynamics-max-epochs", type=int, default=30)
     parser.add_argument("--diversity-coef", type=float, default=1.0)
+    # the MI loss scores every elite on every elite's rollouts (n^2 x batch x k ensemble passes): kept small for CPUs
+    parser.add_argument("--diversity-batch-size", type=int, default=256)
+    parser.add_argument("--model-update-steps", type=int, default=20)
     parser.add_argument("--device", default="auto")
     parser.add_argument("--output", default=os.path.join(RESULTS, "modap_vs_maple"))
     args = parser.parse_args()
@@ -56,13 +59,22 @@ def main() -> None:
         rollout_freq=args.rollout_freq,
         real_ratio=0.05,
         diversity_coef=args.diversity_coef,
+        diversity_batch_size=args.diversity_batch_size,
+        model_update_steps=args.model_update_steps,
         policy_kwargs=dict(net_arch=args.net_arch, gru_hidden_size=args.gru_hidden_size),
         dynamics_kwargs=dict(net_arch=[200, 200, 200, 200], max_epochs=args.dynamics_max_epochs),
         device=args.device,
     )
     start = time.time()
     first = MoDAP("MlpGruPolicy", env, dataset=args.dataset, seed=0, **common)
-    summary = first.pretrain_dynamics()
+    ensemble_path = args.output + "_ensemble.pt"
+    if os.path.exists(ensemble_path):  # reuse the ensemble of an earlier run of the same benchmark
+        first = MoDAP("MlpGruPolicy", env, dataset=args.dataset, seed=0, dynamics=ensemble_path, **common)
+        summary = {"epochs": "(loaded)", "elite_indices": first.dynamics.elite_indices.cpu().numpy()}
+    else:
+        summary = first.pretrain_dynamics()
+        os.makedirs(os.path.dirname(ensemble_path), exist_ok=True)
+        first.dynamics.save(ensemble_path)
     pretrain_time = time.time() - start
     print(f"ensemble: {summary['epochs']} epochs in {pretrain_time:.0f} s, elites {summary['elite_indices'].tolist()}")
     ensemble = first.dynamics

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import runpy
+import os
 import site
 import sys
 from collections.abc import Callable, Sequence
@@ -168,7 +169,8 @@ def with_defaults(argv: Sequence[str], command: str) -> list[str]:
     """
     Command-line arguments with sb3-modap's defaults put in front of the user's: ``--algo modap``; for ``train``
     with ``--algo modap``, ``--conf-file`` sb3-modap's ``modap.yml``; for ``enjoy`` and ``record_video``,
-    ``--folder logs`` (where ``train`` saves). A flag the user gives wins (argparse keeps the last value).
+    ``--folder logs`` (where ``train`` saves); for ``train`` and ``enjoy``, ``--num-threads 1`` when
+    ``OMP_NUM_THREADS`` is unset. A flag the user gives wins (argparse keeps the last value).
     ``--conf-file modap_low_data.yml`` (a bare name that is not a file here) names the packaged configuration.
 
     :param argv: the arguments, without the program name
@@ -183,6 +185,9 @@ def with_defaults(argv: Sequence[str], command: str) -> list[str]:
         defaults += ["--algo", ALGO]
     if (algo or ALGO) != ALGO:
         return defaults + argv
+    # one torch thread unless told otherwise: recurrent updates of small networks run many times faster on CPU
+    if command in ("train", "enjoy") and _given(argv, "--num-threads") is None and "OMP_NUM_THREADS" not in os.environ:
+        defaults += ["--num-threads", "1"]
     if command == "train":
         conf = _given(argv, "-conf", "--conf-file")
         if conf is None:

@@ -356,7 +356,7 @@ def test_no_download_and_malformed_ids(monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(DatasetNotFoundError, match="not in the local Minari store") as info:
         resolve_dataset("nobody/local-only-v0", download=False)
     assert "nobody/local-only-v0" in str(info.value)
-    with pytest.raises(DatasetNotFoundError, match="not a valid dataset id") as info:
+    with pytest.raises(DatasetNotFoundError, match="not a valid Minari dataset id") as info:
         resolve_dataset("no version here")
     assert "no version here" in str(info.value)
     with pytest.raises(TypeError, match="Minari dataset id"):

@@ -240,9 +240,12 @@ def test_pretrained_dynamics_is_shared_not_changed(dataset, tmp_path):
     original = [p.detach().clone() for p in pretrained.parameters()]
     for seed, source in ((1, pretrained), (2, ensemble_path)):
         model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, dynamics=source, **{**TINY, "seed": seed})
+        assert (model.n_models, model.n_init_models) == (TINY["n_models"], TINY["n_init_models"])
         model.learn(40)  # "mi": the model's copy of the elites is trained
         assert not all(th.equal(a, b) for a, b in zip(original, model.dynamics.parameters()))
     assert all(th.equal(a, b) for a, b in zip(original, pretrained.parameters()))
+    with pytest.warns(UserWarning, match="ignored"):
+        MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, dynamics=pretrained, **{**TINY, "n_models": 1})
 
 
 def test_custom_regularizer(dataset):
@@ -384,3 +387,18 @@ def test_cuda(dataset):
 
 if __name__ == "__main__":  # pragma: no cover
     pytest.main([os.path.abspath(__file__), "-v"])
+
+
+def test_termination_rule_follows_env_kwargs():
+    from sb3_modap.common.collection import collect_dataset
+
+    hopper = collect_dataset("Hopper-v5", "random", 300, f"test/hopper/random{uuid.uuid4().hex[:6]}-v0")
+    fallen = th.zeros(1, 11)  # torso height 0: unhealthy
+    action = th.zeros(1, 3)
+    for kwargs, terminates in (({}, True), ({"terminate_when_unhealthy": False}, False)):
+        model = MoDAP("MlpGruPolicy", gym.make("Hopper-v5", **kwargs), dataset=hopper, **TINY)
+        assert bool(model._termination(fallen, action, fallen)) is terminates
+    if "test/MyHopper-v0" not in gym.registry:
+        gym.register("test/MyHopper-v0", entry_point="gymnasium.envs.mujoco.hopper_v5:HopperEnv", max_episode_steps=1000)
+    with pytest.warns(UserWarning, match="collected on Hopper-v5"):
+        MoDAP("MlpGruPolicy", gym.make("test/MyHopper-v0"), dataset=hopper, **TINY)

@@ -93,15 +93,27 @@ def _remote_reachable(timeout: float) -> bool:
     return bool(reachable)
 
 
+def _collect_hint(dataset_id: str) -> str:
+    """A collect command for the env the id names (when it names one), writing under a ``local/`` namespace."""
+    parts = dataset_id.split("/")
+    names = {value: key for key, value in MUJOCO_DATASET_NAMES.items()}
+    env_name = names.get(parts[-2].lower()) if len(parts) >= 2 else None
+    env_id = f"{env_name}-v5" if env_name is not None else "<EnvId>"
+    local = f"local/{parts[-2]}" if len(parts) >= 2 else "local/<env>"
+    return (
+        "Make a D4RL-style set locally (random, medium, medium-replay, expert, medium-expert) with:\n"
+        f"  python -m sb3_modap.collect --recipe d4rl --env {env_id} --dataset-id {local}\n"
+        f"then pass dataset='{local}/medium-v0'; or record any policy with\n"
+        f"  python -m sb3_modap.collect --env {env_id} --policy random|model.zip --steps 100000 --dataset-id {local}/random-v0"
+    )
+
+
 def _not_found_message(dataset_id: str, reason: str) -> str:
     local = _local_dataset_ids()
     listed = "\n".join(f"  - {name}" for name in local) if local else "  (none)"
     return (
         f"Minari dataset '{dataset_id}' {reason}.\n"
-        f"Local datasets (in {minari.storage.get_dataset_path()}):\n{listed}\n"
-        "Make one locally with, for instance:\n"
-        f"  python -m sb3_modap.collect --env Pendulum-v1 --policy random --steps 10000 --dataset-id {dataset_id}\n"
-        "or a D4RL-style set with `python -m sb3_modap.collect --recipe d4rl --env <EnvId> --dataset-id <namespace>`."
+        f"Local datasets (in {minari.storage.get_dataset_path()}):\n{listed}\n" + _collect_hint(dataset_id)
     )
 
 
@@ -127,7 +139,7 @@ def resolve_dataset(dataset: str | minari.MinariDataset, download: bool = True, 
         minari.dataset.minari_dataset.parse_dataset_id(dataset)
     except Exception as exc:
         raise DatasetNotFoundError(
-            _not_found_message(dataset, f"is not a valid dataset id ({exc}); ids look like 'namespace/name-v0'")
+            f"'{dataset}' is not a valid Minari dataset id: ids look like 'namespace/name-vN', e.g. 'mujoco/hopper/medium-v0'."
         ) from exc
     ensure_embedded_dataset(dataset)
     if dataset in _local_dataset_ids() or os.path.exists(os.path.join(minari.storage.get_dataset_path(dataset), "data")):

@@ -122,15 +122,19 @@ class MutualInformationRegularizer(DiversityRegularizer):
         return loss, {"diversity_loss": loss.item(), "posterior_accuracy": accuracy.item()}
 
 
-def make_diversity_regularizer(regularizer: str | DiversityRegularizer | None) -> DiversityRegularizer | None:
+def make_diversity_regularizer(
+    regularizer: str | DiversityRegularizer | None, obs_margin: float = 0.1
+) -> DiversityRegularizer | None:
     """
-    :param regularizer: ``"mi"``, ``None`` (no regulariser: MAPLE-style frozen models) or an instance
+    :param regularizer: ``"mi"`` (or ``"mutual_information"``), ``None`` (or ``"none"``, ``"maple"``: no regulariser,
+        MAPLE-style frozen models) or an instance
+    :param obs_margin: state clipping margin given to a regulariser made from a name
     :return: the regulariser instance, or ``None``
     """
     if regularizer is None or isinstance(regularizer, DiversityRegularizer):
         return regularizer
     if isinstance(regularizer, str) and regularizer.lower() in ("mi", "mutual_information"):
-        return MutualInformationRegularizer()
+        return MutualInformationRegularizer(obs_margin=obs_margin)
     if isinstance(regularizer, str) and regularizer.lower() in ("none", "maple"):
         return None
     raise ValueError(

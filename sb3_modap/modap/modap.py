@@ -6,6 +6,7 @@ import copy
 import io
 import pathlib
 import time
+import warnings
 from collections import deque
 from typing import Any, ClassVar, TypeVar
 
@@ -14,6 +15,7 @@ import minari
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from gymnasium.envs.registration import EnvSpec
 from stable_baselines3.common import utils
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ProgressBarCallback
 from stable_baselines3.common.logger import Logger
@@ -59,6 +61,14 @@ class _NormalizedScoreLogger(Logger):
         super().dump(step)
 
 
+def _env_spec(env: GymEnv | str | None) -> EnvSpec | None:
+    if env is None or isinstance(env, str):
+        return None
+    if isinstance(env, VecEnv):
+        return env.get_attr("spec")[0]
+    return env.spec
+
+
 def _env_id(env: GymEnv | str | None) -> str | None:
     if env is None:
         return None
@@ -86,8 +96,9 @@ class MoDAP(OffPolicyAlgorithm):
     spaces and serves evaluation callbacks.
 
     :param policy: the policy model to use (``"MlpGruPolicy"``)
-    :param env: the environment (its spaces are checked against the dataset), a Gymnasium id, or ``None`` to recover
-        it from the dataset
+    :param env: the environment (the dataset's space shapes and action bounds must match; a different env id warns;
+        its spec, kwargs included, picks the rollout termination rule), a Gymnasium id, or ``None`` to recover it
+        from the dataset
     :param dataset: a Minari dataset id or ``minari.MinariDataset``; ``None`` uses the env's default dataset
         (``mujoco/<name>/medium-v0`` for the MuJoCo envs, the embedded dataset for ``Pendulum-v1``)
     :param learning_rate: learning rate of the actor, critics and entropy coefficient (or a schedule)
@@ -105,7 +116,9 @@ class MoDAP(OffPolicyAlgorithm):
     :param model_retain_iterations: the model buffer holds the segments of this many iterations
     :param real_ratio: fraction of real-data segments in each minibatch
     :param hidden_refresh_freq: recompute the GRU states of the real data every this many iterations
-    :param diversity_regularizer: ``"mi"`` (MoDAP), ``None`` (frozen models, MAPLE-style) or a ``DiversityRegularizer``
+    :param diversity_regularizer: ``"mi"`` (MoDAP), ``None`` (frozen models, MAPLE-style) or a ``DiversityRegularizer``.
+        The MI loss scores every elite on every elite's rollouts: its cost grows as
+        ``n_models**2 * diversity_batch_size * rollout_length`` ensemble passes per model update step
     :param diversity_coef: ``lambda``, the weight of the diversity loss
     :param diversity_batch_size: dataset start states per diversity-loss evaluation
     :param model_update_steps: ensemble gradient steps per iteration (with a regulariser)
@@ -113,12 +126,14 @@ class MoDAP(OffPolicyAlgorithm):
     :param uncertainty_penalty: MAPLE/MOPO reward penalty coefficient (0 for MoDAP, 0.25 for MAPLE's D4RL default)
     :param obs_clip_margin: rollout states are clipped to the data range widened by this fraction of its width
     :param dynamics: a pre-trained ``DynamicsEnsemble`` (or the path of one saved with ``DynamicsEnsemble.save``)
-        to start from; ``None`` trains one on the first ``learn()``
+        to start from (copied: the caller's ensemble is never changed); its sizes replace ``n_models``,
+        ``n_init_models`` and ``dynamics_kwargs`` (with a warning when they differ); ``None`` trains one on the first
+        ``learn()``
     :param dynamics_kwargs: keyword arguments of ``DynamicsEnsemble`` (``net_arch``, ``max_epochs``,
         ``learning_rate``, ``weight_decay``, ...)
     :param termination_fn: ``(obs, action, next_obs) -> bool tensor``; ``None`` picks the env's rule
     :param policy_kwargs: keyword arguments of the policy (``net_arch``, ``gru_hidden_size``, ...)
-    :param stats_window_size: window size of the rollout logging
+    :param stats_window_size: SB3's episode-statistics window (unused: offline training runs no episodes)
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param verbose: 0 no output, 1 info, 2 debug
     :param seed: seed of the pseudo-random generators
@@ -215,7 +230,7 @@ class MoDAP(OffPolicyAlgorithm):
             real_ratio,
             hidden_refresh_freq,
         )
-        self.diversity_regularizer = make_diversity_regularizer(diversity_regularizer)
+        self.diversity_regularizer = make_diversity_regularizer(diversity_regularizer, obs_margin=obs_clip_margin)
         self.diversity_coef, self.diversity_batch_size = diversity_coef, diversity_batch_size
         self.model_update_steps, self.dynamics_batch_size = model_update_steps, dynamics_batch_size
         self.uncertainty_penalty, self.obs_clip_margin = uncertainty_penalty, obs_clip_margin
@@ -223,6 +238,8 @@ class MoDAP(OffPolicyAlgorithm):
         self.termination_fn = termination_fn
         self._pretrained_dynamics = DynamicsEnsemble.load(dynamics, device="cpu") if isinstance(dynamics, str) else dynamics
         self.env_id = _env_id(env)
+        # the spec (kwargs included) picks the termination rule, also after loading without env
+        self.env_spec = _env_spec(env)
         self.offline_data: OfflineData | None = None
         self.dataset_id: str | None = None
         self.ref_scores: tuple[float | None, float | None] = (None, None)
@@ -233,6 +250,12 @@ class MoDAP(OffPolicyAlgorithm):
         if minari_dataset is not None:
             assert self.observation_space is not None and self.action_space is not None
             check_spaces(minari_dataset, self.observation_space, self.action_space)
+            data_spec = minari_dataset.env_spec
+            if data_spec is not None and self.env_id is not None and data_spec.id != self.env_id:
+                warnings.warn(
+                    f"Dataset '{minari_dataset.spec.dataset_id}' was collected on {data_spec.id}, the env is {self.env_id}: "
+                    "their spaces match, but the dynamics, rewards and reference scores may not."
+                )
             self.set_dataset(minari_dataset)
         if _init_setup_model:
             self._setup_model()
@@ -372,7 +395,9 @@ class MoDAP(OffPolicyAlgorithm):
             self.ent_coef_tensor = th.tensor(float(self.ent_coef), device=self.device)
         self._setup_dynamics()
         self.model_buffer: SegmentBuffer | None = None
-        self._termination: TerminationFn = get_termination_fn(self.env_id, self.termination_fn)
+        self._termination: TerminationFn = get_termination_fn(
+            getattr(self, "env_spec", None) or self.env_id, self.termination_fn
+        )
 
     def _setup_dynamics(self) -> None:
         assert self.observation_space is not None and self.action_space is not None
@@ -388,6 +413,11 @@ class MoDAP(OffPolicyAlgorithm):
             self.dynamics = copy.deepcopy(pretrained).to(self.device)
             self._pretrained_dynamics = None
             kwargs = self.dynamics._constructor_kwargs()
+            if (self.n_models, self.n_init_models) != (kwargs["n_models"], kwargs["n_init_models"]) or self.dynamics_kwargs:
+                warnings.warn(
+                    f"The given dynamics ensemble sets the models: {kwargs['n_models']} elites of {kwargs['n_init_models']}"
+                    f" (n_models={self.n_models}, n_init_models={self.n_init_models} and dynamics_kwargs are ignored)."
+                )
             self.n_models, self.n_init_models = kwargs.pop("n_models"), kwargs.pop("n_init_models")
             kwargs.pop("obs_dim"), kwargs.pop("action_dim")
             self.dynamics_kwargs = kwargs
@@ -444,8 +474,9 @@ class MoDAP(OffPolicyAlgorithm):
         if self.ent_coef_optimizer is not None:
             optimizers.append(self.ent_coef_optimizer)
         self._update_learning_rate(optimizers)
-        q_low = float(self.dynamics.reward_low) / (1.0 - self.gamma)
-        q_high = float(self.dynamics.reward_high) / (1.0 - self.gamma)
+        # with terminations a return can stop anywhere between 0 and the infinite-horizon bounds
+        q_low = min(float(self.dynamics.reward_low), 0.0) / (1.0 - self.gamma)
+        q_high = max(float(self.dynamics.reward_high), 0.0) / (1.0 - self.gamma)
         stats: dict[str, list[float]] = {"actor_loss": [], "critic_loss": [], "ent_coef": [], "ent_coef_loss": []}
         for _ in range(gradient_steps):
             batch = self._sample_batch(batch_size)
@@ -521,11 +552,13 @@ class MoDAP(OffPolicyAlgorithm):
         """The model update of an iteration: ``L_MLE + diversity_coef * L_div`` on the elites (none without a regulariser)."""
         real = self._real_tensors()
         # load(path, diversity_regularizer="mi") (rl_zoo3's -i) sets the attribute to a str
-        regularizer = self.diversity_regularizer = make_diversity_regularizer(self.diversity_regularizer)
+        regularizer = self.diversity_regularizer = make_diversity_regularizer(
+            self.diversity_regularizer, obs_margin=self.obs_clip_margin
+        )
         if regularizer is None or self.model_update_steps == 0:
             # frozen models: measure what the MI objective would see, for comparison with MoDAP runs
             with th.no_grad():
-                _, stats = MutualInformationRegularizer(self.rollout_length).loss(
+                _, stats = MutualInformationRegularizer(self.rollout_length, obs_margin=self.obs_clip_margin).loss(
                     self.dynamics,
                     self.policy,
                     self._real_segments(self._random_starts(self.diversity_batch_size)),
