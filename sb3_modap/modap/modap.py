@@ -237,9 +237,9 @@ class MoDAP(OffPolicyAlgorithm):
         self.dynamics_kwargs = dict(dynamics_kwargs or {})
         self.termination_fn = termination_fn
         self._pretrained_dynamics = DynamicsEnsemble.load(dynamics, device="cpu") if isinstance(dynamics, str) else dynamics
-        self.env_id = _env_id(env)
         # the spec (kwargs included) picks the termination rule, also after loading without env
-        self.env_spec = _env_spec(env)
+        self.env_spec = _env_spec(self.env)
+        self.env_id = _env_id(self.env) or _env_id(env)
         self.offline_data: OfflineData | None = None
         self.dataset_id: str | None = None
         self.ref_scores: tuple[float | None, float | None] = (None, None)
