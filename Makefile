@@ -8,6 +8,9 @@ pytest:
 
 test: pytest
 
+quick:
+	python -m pytest -v -m "not slow" --durations=15 tests/
+
 type:
 	mypy sb3_modap/
 
@@ -23,4 +26,4 @@ check-codestyle:
 
 commit-checks: format type lint
 
-.PHONY: pytest test type lint format check-codestyle commit-checks
+.PHONY: pytest test quick type lint format check-codestyle commit-checks

@@ -36,10 +36,10 @@ from torch.nn import functional as F
 import sb3_modap
 from sb3_modap.common.data import OfflineData
 from sb3_modap.common.dynamics import DynamicsEnsemble
+from sb3_modap.common.recurrent.policies import MlpGruPolicy
 from sb3_modap.common.rollout import model_rollout
 from sb3_modap.common.termination import get_termination_fn
 from sb3_modap.common.type_aliases import SegmentSamples
-from sb3_modap.modap.policies import MlpGruPolicy
 
 OBS_DIM, ACT_DIM = 11, 3
 N_INIT_MODELS, N_MODELS = 7, 5

@@ -21,7 +21,8 @@ import shutil
 import sys
 from pathlib import Path
 
-from sb3_modap.common.collection import RECIPE_DATASETS, collect_dataset, d4rl_recipe
+from sb3_modap.common.collection import collect_dataset, d4rl_recipe
+from sb3_modap.common.d4rl import MEDIUM_FRACTION, RECIPE_DATASETS
 from sb3_modap.common.embedded import EMBEDDED_DATASETS, EMBEDDED_RECIPES
 
 PROG = "python -m sb3_modap.collect"
@@ -72,7 +73,7 @@ def make_parser() -> argparse.ArgumentParser:
     recipe.add_argument("--n-eval-episodes", type=int, help="episodes per evaluation (default 10)")
     recipe.add_argument("--datasets", nargs="+", choices=RECIPE_DATASETS, help="datasets to write (default all)")
     recipe.add_argument(
-        "--medium-fraction", type=float, default=1.0 / 3.0, help="normalised return of the medium policy (default 1/3)"
+        "--medium-fraction", type=float, default=MEDIUM_FRACTION, help="normalised return of the medium policy (default 1/3)"
     )
     recipe.add_argument("--output-dir", help="checkpoints and recipe.json (default logs/collect/<env>)")
     recipe.add_argument("--version", type=int, default=0, help="version K of the recipe's ids <prefix>/<name>-vK (default 0)")

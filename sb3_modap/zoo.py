@@ -8,8 +8,8 @@ own command lines with ``"modap"`` registered; see ``docs/zoo.md``.
 from __future__ import annotations
 
 import argparse
-import runpy
 import os
+import runpy
 import site
 import sys
 from collections.abc import Callable, Sequence

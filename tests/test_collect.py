@@ -14,13 +14,13 @@ from stable_baselines3 import PPO, SAC
 from sb3_modap.collect import main
 from sb3_modap.common.collection import (
     D4RL_REFERENCE_SCORES,
-    _choose_medium,
     collect_dataset,
     d4rl_recipe,
     evaluate_returns,
     load_sb3_model,
     reference_scores,
 )
+from sb3_modap.common.collection.recipe import _choose_medium
 from sb3_modap.common.embedded import (
     EMBEDDED_BEHAVIOUR_RETURNS,
     EMBEDDED_DATASETS,

@@ -271,7 +271,7 @@ def test_custom_regularizer(dataset):
 def test_uncertainty_penalty_lowers_rollout_rewards(dataset):
     model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **TINY)
     model.pretrain_dynamics()
-    start = model._real_segments(th.arange(32))
+    start = model.real_buffer.segments(th.arange(32))
     rewards = []
     for penalty in (0.0, 1.0):
         th.manual_seed(0)
@@ -291,11 +291,64 @@ def test_uncertainty_penalty_lowers_rollout_rewards(dataset):
         (dict(real_ratio=1.5), "real_ratio"),
         (dict(rollout_length=0), "rollout_length"),
         (dict(dynamics_kwargs=dict(n_models=3)), "dynamics_kwargs"),
+        (dict(batch_size=0), r"batch_size must be an integer >= 1, got 0"),
+        (dict(batch_size=-4), "batch_size"),
+        (dict(rollout_batch_size=0), "rollout_batch_size"),
+        (dict(model_retain_iterations=0), "model_retain_iterations"),
+        (dict(hidden_refresh_freq=0), "hidden_refresh_freq"),
+        (dict(diversity_batch_size=0), "diversity_batch_size"),
+        (dict(dynamics_batch_size=0), "dynamics_batch_size"),
+        (dict(rollout_freq=0), "rollout_freq"),
+        (dict(n_models=2.5), r"n_models must be an integer >= 1, got 2.5"),
+        (dict(gamma=1.0), r"gamma must be in \[0, 1\), got 1.0"),
+        (dict(tau=0.0), "tau"),
+        (dict(obs_clip_margin=-0.1), "obs_clip_margin"),
+        (dict(uncertainty_penalty=-1.0), "uncertainty_penalty"),
+        (dict(diversity_coef=float("nan")), "diversity_coef must be a finite number"),
+        (dict(model_update_steps=-1), r"model_update_steps must be an integer >= 0"),
     ],
 )
 def test_parameter_errors(dataset, kwargs, match):
     with pytest.raises(ValueError, match=match):
         MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **{**TINY, **kwargs})
+
+
+def test_integral_floats_are_ints(dataset):
+    # YAML and rl_zoo3's -params give 2.0 for 2
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **{**TINY, "n_models": 2.0, "batch_size": 16.0})
+    assert model.n_models == 2 and isinstance(model.n_models, int)
+    assert model.batch_size == 16 and isinstance(model.batch_size, int)
+    with pytest.raises(ValueError, match="total_timesteps"):
+        model.learn(-1)
+
+
+def test_log_interval_none_and_normalized_score_of_a_new_dataset(dataset, tmp_path):
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **TINY)
+    model.learn(20, log_interval=None)  # rl_zoo3's --log-interval -2 passes None, as SB3 accepts
+    other = make_pendulum_dataset(n_episodes=2)
+    other.storage.update_metadata({"ref_min_score": -1000.0, "ref_max_score": -200.0})
+    model.set_dataset(minari.load_dataset(other.spec.dataset_id))
+    # the logger reads the reference scores at each dump: none is stale after set_dataset
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(16, reset_num_timesteps=False, log_interval=None)
+    model.logger.record("eval/mean_reward", -600.0)
+    model.logger.dump(step=model.num_timesteps)
+    with open(tmp_path / "progress.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert float(rows[-1]["eval/normalized_score"]) == pytest.approx(50.0)
+
+
+def test_resumed_learn_regenerates_rollouts(dataset, tmp_path):
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **{**TINY, "real_ratio": 0.25})
+    model.learn(24)  # stops inside the second iteration
+    model.save(tmp_path / "model.zip")
+    loaded = MoDAP.load(tmp_path / "model.zip", dataset=dataset)
+    assert loaded.model_buffer is None and loaded._iteration_start_step == 16
+    with pytest.warns(UserWarning, match="rollout buffer is empty"):
+        loaded.learn(4, reset_num_timesteps=False)
+    # the minibatches mixed model segments again at once, instead of real data only until the next iteration
+    assert loaded.model_buffer is not None and len(loaded.model_buffer) == TINY["rollout_batch_size"]
+    assert loaded.num_timesteps == 28
 
 
 def test_input_errors(dataset, tmp_path):
@@ -313,6 +366,7 @@ def test_input_errors(dataset, tmp_path):
         MoDAP.load(corrupt)
 
 
+@pytest.mark.slow
 def test_learns_from_medium_data():
     """On the embedded medium Pendulum-v1 data, MoDAP beats the midpoint of random and behaviour returns."""
     dataset_id = EMBEDDED_DATASETS["Pendulum-v1"]
@@ -342,6 +396,7 @@ def test_learns_from_medium_data():
     assert mean_return >= threshold, f"return {mean_return:.0f} below the midpoint {threshold:.0f}"
 
 
+@pytest.mark.slow
 def test_diversity_regularizer_makes_models_identifiable():
     """With the MI regulariser, each model's rollouts identify it far more often, at little cost in data fit."""
     # observation noise gives the models wide predictive distributions, so frozen models are hard to tell apart

@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import nbformat
+import pytest
 from jupyter_client.kernelspec import KernelSpecManager
 from jupyter_client.manager import KernelManager
 from nbclient import NotebookClient
@@ -18,6 +19,7 @@ def test_quickstart_is_saved_without_outputs():
             assert cell.outputs == [] and cell.execution_count is None, "clear the notebook's outputs before committing"
 
 
+@pytest.mark.slow
 def test_quickstart_runs(tmp_path, monkeypatch):
     # the kernel inherits the environment: the suite's private MINARI_DATASETS_PATH, and a small budget
     monkeypatch.setenv("SB3_MODAP_QUICKSTART_TIMESTEPS", "300")

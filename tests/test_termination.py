@@ -158,11 +158,15 @@ def test_register(monkeypatch):
     def my_fn(obs, action, next_obs):
         return next_obs[..., 0] > 0
 
-    register_termination_fn("MyEnv-v0", my_fn)
+    register_termination_fn("my_package:my-ns/MyEnv-v0", my_fn)
     assert termination.TERMINATION_FNS["MyEnv"] is my_fn
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert get_termination_fn("MyEnv-v3") is my_fn
+        assert get_termination_fn("other-ns/MyEnv") is my_fn
+    # A name that is no Gymnasium id still finds its function.
+    register_termination_fn("My Env", my_fn)
+    assert get_termination_fn("My Env") is my_fn
     # A registered function replaces a built-in rule, whatever the spec's kwargs.
     register_termination_fn("Hopper", my_fn)
     assert get_termination_fn(gym.make("Hopper-v5", healthy_z_range=(0.5, 2.0))) is my_fn
@@ -193,15 +197,17 @@ def test_env_forms(env):
         assert get_termination_fn(env) is TERMINATION_FNS["Hopper"]
 
 
-def test_env_without_spec_warns():
+@pytest.mark.parametrize("make", [HopperEnv, lambda: DummyVecEnv([HopperEnv])], ids=["env", "vec-env"])
+def test_env_without_spec_warns(make):
     with pytest.warns(UserWarning, match="no spec"):
-        fn = get_termination_fn(HopperEnv())
+        fn = get_termination_fn(make())
     assert fn is TERMINATION_FNS["Hopper"]
 
 
-def test_spec_kwargs_build_rule():
+@pytest.mark.parametrize("form", ["spec", "vec-env"])
+def test_spec_kwargs_build_rule(form):
     spec = EnvSpec("Hopper-v5", entry_point=HOPPER_ENTRY_POINT, kwargs={"healthy_z_range": (0.9, 2.0)})
-    fn = get_termination_fn(spec)
+    fn = get_termination_fn(spec if form == "spec" else DummyVecEnv([spec.make]))
     z = th.tensor([0.85, 0.95, 2.5])
     next_obs = th.zeros(3, 11)
     next_obs[:, 0] = z

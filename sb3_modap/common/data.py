@@ -18,16 +18,9 @@ import minari
 import numpy as np
 from gymnasium import spaces
 
-# Minari's MuJoCo datasets, keyed by the Gymnasium env name without version.
-MUJOCO_DATASET_NAMES = {
-    "Hopper": "hopper",
-    "HalfCheetah": "halfcheetah",
-    "Walker2d": "walker2d",
-    "Ant": "ant",
-    "Humanoid": "humanoid",
-    "InvertedPendulum": "invertedpendulum",
-    "InvertedDoublePendulum": "inverteddoublependulum",
-}
+# MUJOCO_DATASET_NAMES stays importable from here, where it used to live
+from sb3_modap.common.d4rl import MUJOCO_DATASET_NAMES as MUJOCO_DATASET_NAMES
+from sb3_modap.common.d4rl import RECIPE_DATASETS, mujoco_dataset_id, mujoco_env_id
 
 # Hosts behind Minari's remotes (``MINARI_REMOTE``), probed before a download so that no network means a quick error.
 _REMOTE_HOSTS = {"hf": "huggingface.co", "gcp": "storage.googleapis.com"}
@@ -39,10 +32,6 @@ class DatasetError(ValueError):
 
 class DatasetNotFoundError(DatasetError, FileNotFoundError):
     """A dataset id that is neither local nor downloadable."""
-
-
-def _env_name(env_id: str) -> str:
-    return env_id.split("/")[-1].split("-v")[0]
 
 
 def default_dataset_id(env_id: str) -> str | None:
@@ -57,8 +46,7 @@ def default_dataset_id(env_id: str) -> str | None:
 
     if env_id in EMBEDDED_DATASETS:
         return EMBEDDED_DATASETS[env_id]
-    name = MUJOCO_DATASET_NAMES.get(_env_name(env_id))
-    return None if name is None else f"mujoco/{name}/medium-v0"
+    return mujoco_dataset_id(env_id, "medium")
 
 
 def _local_dataset_ids() -> list[str]:
@@ -96,12 +84,10 @@ def _remote_reachable(timeout: float) -> bool:
 def _collect_hint(dataset_id: str) -> str:
     """A collect command for the env the id names (when it names one), writing under a ``local/`` namespace."""
     parts = dataset_id.split("/")
-    names = {value: key for key, value in MUJOCO_DATASET_NAMES.items()}
-    env_name = names.get(parts[-2].lower()) if len(parts) >= 2 else None
-    env_id = f"{env_name}-v5" if env_name is not None else "<EnvId>"
+    env_id = mujoco_env_id(dataset_id) or "<EnvId>"
     local = f"local/{parts[-2]}" if len(parts) >= 2 else "local/<env>"
     return (
-        "Make a D4RL-style set locally (random, medium, medium-replay, expert, medium-expert) with:\n"
+        f"Make a D4RL-style set locally ({', '.join(RECIPE_DATASETS)}) with:\n"
         f"  python -m sb3_modap.collect --recipe d4rl --env {env_id} --dataset-id {local}\n"
         f"then pass dataset='{local}/medium-v0'; or record any policy with\n"
         f"  python -m sb3_modap.collect --env {env_id} --policy random|model.zip --steps 100000 --dataset-id {local}/random-v0"
@@ -232,6 +218,45 @@ class OfflineData:
     ref_min_score: float | None = None
     ref_max_score: float | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_episodes(
+        cls,
+        episodes: list[dict[str, np.ndarray]],
+        dataset_id: str | None = None,
+        ref_min_score: float | None = None,
+        ref_max_score: float | None = None,
+        metadata: dict[str, Any] | None = None,
+    ) -> OfflineData:
+        """
+        Offline data from episodes held as arrays (``T + 1`` observations and ``T`` actions each), in float32.
+
+        :param episodes: dicts with ``observations``, ``actions``, ``rewards``, ``terminations``, ``truncations``
+        :param dataset_id: the name shown in messages
+        :param ref_min_score: the random policy's reference return (for normalised scores)
+        :param ref_max_score: the expert policy's reference return
+        :param metadata: extra information (``env_id``)
+        :return: the flat transitions
+        """
+        flat = episodes_to_transitions(episodes)
+        _check_finite(flat, dataset_id or "<arrays>")
+        n = len(flat["rewards"])
+        return cls(
+            observations=flat["observations"].reshape(n, -1).astype(np.float32),
+            actions=flat["actions"].reshape(n, -1).astype(np.float32),
+            rewards=flat["rewards"].astype(np.float32),
+            next_observations=flat["next_observations"].reshape(n, -1).astype(np.float32),
+            terminations=flat["terminations"],
+            truncations=flat["truncations"],
+            episode_index=flat["episode_index"],
+            step_index=flat["step_index"],
+            episode_starts=flat["episode_starts"],
+            episode_lengths=flat["episode_lengths"],
+            dataset_id=dataset_id,
+            ref_min_score=ref_min_score,
+            ref_max_score=ref_max_score,
+            metadata=dict(metadata or {}),
+        )
 
     @property
     def n_transitions(self) -> int:
@@ -378,25 +403,26 @@ def load_offline_data(
     ]
     if not episodes:
         raise DatasetError(f"Dataset '{dataset_id}' is empty (all its episodes have no steps).")
-    for ep in episodes:
+    expected = {"observations": dataset.observation_space.shape, "actions": dataset.action_space.shape}
+    for number, ep in enumerate(episodes):
         if isinstance(ep["observations"], dict) or isinstance(ep["actions"], dict):
             raise DatasetError(f"Dataset '{dataset_id}' has dict observations or actions; MoDAP needs flat Box spaces.")
-    flat = episodes_to_transitions(episodes)
-    _check_finite(flat, dataset_id)
-    obs_dim = int(np.prod(dataset.observation_space.shape))
-    act_dim = int(np.prod(dataset.action_space.shape))
+        for key, shape in expected.items():
+            stored = np.shape(ep[key])
+            if stored[1:] != tuple(shape or ()):
+                raise DatasetError(
+                    f"Dataset '{dataset_id}', episode {number}: stored {key} have shape {stored}, but the dataset's "
+                    f"{key[:-1]} space has shape {shape} (expected ({stored[0]}, *{shape})). The dataset was written "
+                    "with other spaces than it declares: re-create it."
+                )
+        if len(ep["observations"]) != len(ep["actions"]) + 1:
+            raise DatasetError(
+                f"Dataset '{dataset_id}', episode {number}: {len(ep['observations'])} observations for "
+                f"{len(ep['actions'])} actions; Minari episodes hold one observation more than actions."
+            )
     metadata = dataset.storage.metadata
-    return OfflineData(
-        observations=flat["observations"].reshape(-1, obs_dim).astype(np.float32),
-        actions=flat["actions"].reshape(-1, act_dim).astype(np.float32),
-        rewards=flat["rewards"].astype(np.float32),
-        next_observations=flat["next_observations"].reshape(-1, obs_dim).astype(np.float32),
-        terminations=flat["terminations"],
-        truncations=flat["truncations"],
-        episode_index=flat["episode_index"],
-        step_index=flat["step_index"],
-        episode_starts=flat["episode_starts"],
-        episode_lengths=flat["episode_lengths"],
+    return OfflineData.from_episodes(
+        episodes,
         dataset_id=dataset_id,
         ref_min_score=metadata.get("ref_min_score"),
         ref_max_score=metadata.get("ref_max_score"),

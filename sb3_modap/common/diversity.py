@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import math
+import warnings
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch as th
 
 from sb3_modap.common.dynamics import DynamicsEnsemble
+from sb3_modap.common.recurrent.policies import MlpGruPolicy
 from sb3_modap.common.termination import TerminationFn, never_terminate
 from sb3_modap.common.type_aliases import SegmentSamples
-
-if TYPE_CHECKING:
-    from sb3_modap.modap.policies import MlpGruPolicy
 
 
 class DiversityRegularizer(ABC):
@@ -67,13 +66,29 @@ class MutualInformationRegularizer(DiversityRegularizer):
 
     :param rollout_length: ``k`` (``None``: the algorithm's ``rollout_length``)
     :param log_prob_clip: bound of the per-step log-likelihoods
-    :param obs_margin: widening of the state clipping range, as in the rollout generator
+    :param obs_clip_margin: widening of the state clipping range, as in the rollout generator
+    :param obs_margin: deprecated name of ``obs_clip_margin``
     """
 
-    def __init__(self, rollout_length: int | None = None, log_prob_clip: float = 100.0, obs_margin: float = 0.1):
+    def __init__(
+        self,
+        rollout_length: int | None = None,
+        log_prob_clip: float = 100.0,
+        obs_clip_margin: float = 0.1,
+        obs_margin: float | None = None,
+    ):
+        if obs_margin is not None:
+            warnings.warn("obs_margin is deprecated: use obs_clip_margin", DeprecationWarning, stacklevel=2)
+            obs_clip_margin = obs_margin
         self.rollout_length = rollout_length
         self.log_prob_clip = log_prob_clip
-        self.obs_margin = obs_margin
+        self.obs_clip_margin = obs_clip_margin
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # zips written by 0.1.0 pickled the margin under its old name
+        if "obs_margin" in state:
+            state["obs_clip_margin"] = state.pop("obs_margin")
+        self.__dict__.update(state)
 
     def loss(
         self,
@@ -85,37 +100,27 @@ class MutualInformationRegularizer(DiversityRegularizer):
         n_models, batch = dynamics.n_models, len(start.previous_actions)
         k = self.rollout_length or start.actions.shape[1]
         device = start.observations.device
-        width = dynamics.obs_high - dynamics.obs_low
-        low, high = dynamics.obs_low - self.obs_margin * width, dynamics.obs_high + self.obs_margin * width
-        # one trajectory per (generating model, start): (n_models, batch, ...)
-        obs = start.observations[:, 0].expand(n_models, -1, -1)
-        previous = start.previous_actions.expand(n_models, -1, -1).reshape(n_models * batch, -1)
-        hidden = start.actor_hidden.expand(n_models, -1, -1).reshape(n_models * batch, -1)
+        # one trajectory per (generating model, start), flattened generator-major: (n_models * batch, ...)
+        generator_index = th.arange(n_models, device=device).repeat_interleave(batch)
+        obs = start.observations[:, 0].repeat(n_models, 1)
+        previous = start.previous_actions.repeat(n_models, 1)
+        hidden = start.actor_hidden.repeat(n_models, 1)
         alive = th.ones(n_models, batch, device=device)
         log_lik = th.zeros(n_models, n_models, batch, device=device)  # (generator m, scorer m', batch)
-        diagonal = th.arange(n_models, device=device)
         for _ in range(k):
             with th.no_grad():
-                scaled_action, hidden = policy.actor.step(obs.reshape(n_models * batch, -1).detach(), previous, hidden)
-            action = policy.unscale_action_tensor(scaled_action).reshape(n_models, batch, -1)
-            # every elite on every trajectory's step: (scorer, generator * batch, out)
-            mean, logstd = dynamics.forward_normalized(
-                obs.reshape(1, n_models * batch, -1).expand(n_models, -1, -1).reshape(n_models, n_models * batch, -1),
-                action.reshape(1, n_models * batch, -1).expand(n_models, -1, -1),
-            )
-            mean = mean.reshape(n_models, n_models, batch, -1)  # (scorer, generator, batch, out)
-            logstd = logstd.reshape(n_models, n_models, batch, -1)
-            own_mean, own_logstd = mean[diagonal, diagonal], logstd[diagonal, diagonal]  # (generator, batch, out)
-            target = own_mean + th.exp(own_logstd) * th.randn_like(own_mean)
-            step_ll = dynamics.normalized_log_prob(target.unsqueeze(0), mean, logstd)  # (scorer, generator, batch)
-            step_ll = step_ll.clamp(-self.log_prob_clip, self.log_prob_clip).transpose(0, 1)
-            log_lik = log_lik + step_ll * alive.unsqueeze(1)
-            next_obs, _ = dynamics.denormalize_target(obs, target)
-            next_obs = next_obs.clamp(low, high)
+                scaled_action, hidden = policy.actor.step(obs.detach(), previous, hidden)
+            action = policy.unscale_action_tensor(scaled_action)
+            # every elite scores every trajectory's step: mean, logstd (scorer, generator * batch, out)
+            step = dynamics.step(obs, action, generator_index, self.obs_clip_margin)
+            step_ll = dynamics.normalized_log_prob(step.target.unsqueeze(0), step.mean, step.logstd)
+            step_ll = step_ll.clamp(-self.log_prob_clip, self.log_prob_clip).reshape(n_models, n_models, batch)
+            log_lik = log_lik + step_ll.transpose(0, 1) * alive.unsqueeze(1)
             with th.no_grad():
-                terminated = termination_fn(obs, action, next_obs).float()
+                terminated = termination_fn(obs, action, step.next_obs).float().reshape(n_models, batch)
             alive = alive * (1.0 - terminated)
-            obs, previous = next_obs, scaled_action
+            obs, previous = step.next_obs, scaled_action
+        diagonal = th.arange(n_models, device=device)
         log_posterior = log_lik[diagonal, diagonal] - th.logsumexp(log_lik, dim=1)  # (generator, batch)
         loss = -(log_posterior.mean()) - math.log(n_models)
         accuracy = (log_lik.argmax(dim=1) == diagonal.unsqueeze(1)).float().mean()
@@ -123,18 +128,18 @@ class MutualInformationRegularizer(DiversityRegularizer):
 
 
 def make_diversity_regularizer(
-    regularizer: str | DiversityRegularizer | None, obs_margin: float = 0.1
+    regularizer: str | DiversityRegularizer | None, obs_clip_margin: float = 0.1
 ) -> DiversityRegularizer | None:
     """
     :param regularizer: ``"mi"`` (or ``"mutual_information"``), ``None`` (or ``"none"``, ``"maple"``: no regulariser,
         MAPLE-style frozen models) or an instance
-    :param obs_margin: state clipping margin given to a regulariser made from a name
+    :param obs_clip_margin: state clipping margin given to a regulariser made from a name
     :return: the regulariser instance, or ``None``
     """
     if regularizer is None or isinstance(regularizer, DiversityRegularizer):
         return regularizer
     if isinstance(regularizer, str) and regularizer.lower() in ("mi", "mutual_information"):
-        return MutualInformationRegularizer(obs_margin=obs_margin)
+        return MutualInformationRegularizer(obs_clip_margin=obs_clip_margin)
     if isinstance(regularizer, str) and regularizer.lower() in ("none", "maple"):
         return None
     raise ValueError(

@@ -28,15 +28,15 @@ from __future__ import annotations
 
 import inspect
 import os
-import re
 import warnings
 from collections.abc import Callable
-from typing import Any
 
 import gymnasium as gym
 import torch as th
 from gymnasium.envs.registration import EnvSpec
 from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_modap.common.env_ids import env_class_name, env_id_and_kwargs, split_env_id
 
 TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 
@@ -245,16 +245,13 @@ _DEFAULT_XML_FILES = {
 TERMINATION_FNS: dict[str, TerminationFn] = dict(_BUILTIN_FNS)
 """Termination functions keyed by env name without namespace or version (``"Hopper"``)."""
 
-_VERSION_SUFFIX = re.compile(r"-v(\d+)$")
 
-
-def _parse_env_id(env_id: str) -> tuple[str, int | None]:
-    # "ALE/Pong-v5" -> ("Pong", 5); "module:Hopper-v5" -> ("Hopper", 5)
-    name = env_id.split(":")[-1].split("/")[-1]
-    match = _VERSION_SUFFIX.search(name)
-    if match is None:
-        return name, None
-    return name[: match.start()], int(match.group(1))
+def _name_and_version(env_id: str) -> tuple[str, int | None]:
+    try:
+        _, name, version = split_env_id(env_id)
+    except ValueError:  # not a Gymnasium id, so no env has it; a function registered under it is still found
+        return env_id, None
+    return name, version
 
 
 def register_termination_fn(env_name: str, fn: TerminationFn) -> None:
@@ -262,13 +259,13 @@ def register_termination_fn(env_name: str, fn: TerminationFn) -> None:
     Register the termination function used for an env, replacing any built-in one.
 
     :param env_name: the env name, with or without namespace and version (``"MyEnv"``, ``"MyEnv-v0"``); the
-        function serves every version
+        function serves every version and namespace
     :param fn: function of ``(obs, action, next_obs)`` tensors with leading batch dims, returning a bool tensor
         of shape ``next_obs.shape[:-1]``
     """
     if not callable(fn):
         raise TypeError(f"The termination function for {env_name!r} must be callable, got {fn!r}")
-    TERMINATION_FNS[_parse_env_id(env_name)[0]] = fn
+    TERMINATION_FNS[_name_and_version(env_name)[0]] = fn
 
 
 def _lookup_name(name: str) -> str | None:
@@ -280,26 +277,6 @@ def _lookup_name(name: str) -> str | None:
         if candidate in by_lower:
             return by_lower[candidate]
     return None
-
-
-def _spec_of(env: Any) -> tuple[str | None, dict[str, Any]]:
-    """The env id (or class-derived name) and the make kwargs of an env, spec, VecEnv or id."""
-    if isinstance(env, str):
-        return env, {}
-    if isinstance(env, EnvSpec):
-        return env.id, dict(env.kwargs)
-    if isinstance(env, VecEnv):
-        return _spec_of(env.get_attr("spec", indices=[0])[0] or env.get_attr("unwrapped", indices=[0])[0])
-    if isinstance(env, gym.Env):
-        if env.spec is not None:
-            return _spec_of(env.spec)
-        name = type(env.unwrapped).__name__.removesuffix("Env")
-        warnings.warn(
-            f"The env {env!r} has no spec: using the termination rule of {name!r} with its default kwargs, "
-            "pass termination_fn= if the env was built with other ones."
-        )
-        return name, {}
-    raise TypeError(f"Expected an env id, a gymnasium.Env, an EnvSpec or a VecEnv, got {type(env).__name__}")
 
 
 def _fallback_warning(what: str) -> None:
@@ -335,8 +312,15 @@ def get_termination_fn(
     if env is None:
         _fallback_warning("an unspecified env")
         return never_terminate
-    env_id, kwargs = _spec_of(env)
-    name, version = _parse_env_id(env_id or "")
+    env_id, kwargs = env_id_and_kwargs(env)
+    if env_id is None:
+        assert not isinstance(env, str | EnvSpec)
+        env_id = env_class_name(env)
+        warnings.warn(
+            f"The env {env!r} has no spec: using the termination rule of {env_id!r} with its default kwargs, "
+            "pass termination_fn= if the env was built with other ones."
+        )
+    name, version = _name_and_version(env_id)
     key = _lookup_name(name)
     if key is None:
         _fallback_warning(f"the env {env_id!r}")

@@ -22,3 +22,12 @@ class SegmentSamples(NamedTuple):
     masks: th.Tensor  # (batch, k), float: 1 for steps inside the segment
     actor_hidden: th.Tensor  # (batch, gru_hidden_size): actor GRU state before s_0
     critic_hidden: th.Tensor  # (batch, gru_hidden_size): critic GRU state before s_0
+
+
+class TransitionSamples(NamedTuple):
+    """A batch of real transitions, actions in the env's units (the dynamics models' inputs)."""
+
+    observations: th.Tensor  # (batch, obs_dim)
+    actions: th.Tensor  # (batch, action_dim)
+    next_observations: th.Tensor  # (batch, obs_dim)
+    rewards: th.Tensor  # (batch,)

@@ -1,0 +1,24 @@
+"""
+Make Minari datasets from Gymnasium environments: random or saved SB3 policies, and a D4RL-style recipe.
+
+- :mod:`~sb3_modap.common.collection.episodes`: run a policy for env episodes, evaluate its returns;
+- :mod:`~sb3_modap.common.collection.writing`: write Minari datasets (:func:`collect_dataset`);
+- :mod:`~sb3_modap.common.collection.sb3_models`: load a model saved by any SB3 algorithm;
+- :mod:`~sb3_modap.common.collection.recipe`: the D4RL recipe (:func:`d4rl_recipe`).
+"""
+
+from sb3_modap.common.collection.episodes import evaluate_returns
+from sb3_modap.common.collection.recipe import d4rl_recipe
+from sb3_modap.common.collection.sb3_models import load_sb3_model
+from sb3_modap.common.collection.writing import collect_dataset
+from sb3_modap.common.d4rl import D4RL_REFERENCE_SCORES, RECIPE_DATASETS, reference_scores
+
+__all__ = [
+    "D4RL_REFERENCE_SCORES",
+    "RECIPE_DATASETS",
+    "collect_dataset",
+    "d4rl_recipe",
+    "evaluate_returns",
+    "load_sb3_model",
+    "reference_scores",
+]

@@ -1,0 +1,374 @@
+"""The D4RL recipe: train an SB3 SAC behaviour policy, then write D4RL-style datasets of its checkpoints."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import minari
+import numpy as np
+from gymnasium import spaces
+from minari.data_collector import EpisodeBuffer
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.utils import set_random_seed
+
+from sb3_modap.common.collection.episodes import evaluate_returns, make_env, replay_buffer_episodes, run_episodes
+from sb3_modap.common.collection.writing import check_dataset_id, resolve_ref_scores, write_dataset
+from sb3_modap.common.d4rl import MEDIUM_FRACTION, RECIPE_DATASETS
+from sb3_modap.common.env_ids import env_id_of
+
+__all__ = ["d4rl_recipe"]
+
+# Evaluation episodes use reset seeds far from the collection ones so they never share initial states.
+_EVAL_SEED_OFFSET = 1_000_000
+
+
+class _CheckpointEvaluation(BaseCallback):
+    """Every ``freq`` steps, save the model and evaluate it on fixed starts."""
+
+    def __init__(
+        self, eval_env: gym.Env, freq: int, save_dir: Path, n_eval_episodes: int, deterministic: bool, seed: int, verbose: int
+    ) -> None:
+        super().__init__(verbose)
+        self.eval_env = eval_env
+        self.freq = freq
+        self.save_dir = save_dir
+        self.n_eval_episodes = n_eval_episodes
+        self.deterministic = deterministic
+        self.seed = seed
+        self.checkpoints: list[dict[str, Any]] = []
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.freq == 0:
+            path = self.save_dir / f"sac_{self.num_timesteps}_steps.zip"
+            self.model.save(path)
+            returns = evaluate_returns(self.eval_env, self.model, self.n_eval_episodes, self.deterministic, self.seed)
+            self.checkpoints.append({"timesteps": self.num_timesteps, "path": str(path), "mean_return": float(returns.mean())})
+            if self.verbose > 0:
+                print(f"checkpoint {self.num_timesteps} steps: mean return {returns.mean():.1f} +/- {returns.std():.1f}")
+        return True
+
+
+def _choose_medium(
+    checkpoints: list[dict[str, Any]], refs: tuple[float, float], fraction: float
+) -> tuple[dict[str, Any], bool]:
+    ref_min, ref_max = refs
+    for checkpoint in checkpoints:
+        checkpoint["normalized"] = (checkpoint["mean_return"] - ref_min) / (ref_max - ref_min)
+    reached = [c for c in checkpoints if c["normalized"] >= fraction]
+    if reached:
+        return reached[0], True
+    best = max(checkpoints, key=lambda c: c["mean_return"])
+    warnings.warn(
+        f"No checkpoint reached a normalised return of {fraction:.2f}; the medium policy is the best one"
+        f" ({best['timesteps']} steps, normalised {best['normalized']:.2f}). Train longer (train_steps)."
+    )
+    return best, False
+
+
+@dataclass
+class _RecipeWriter:
+    """Runs the recipe's policies and writes its datasets with a shared description of the recipe."""
+
+    env: gym.Env
+    ids: dict[str, str]
+    refs: tuple[float, float]
+    description: str
+    n_eval_episodes: int
+    deterministic: bool
+    seed: int
+    overwrite: bool
+    progress_bar: bool
+
+    def run(self, policy: SAC | None, name: str, **kwargs: Any) -> tuple[list[EpisodeBuffer], bool]:
+        """Run episodes of ``policy`` (``None``: random actions) for the dataset ``name``, from the recipe's seed."""
+        set_random_seed(self.seed)
+        return run_episodes(
+            self.env,
+            policy,
+            deterministic=self.deterministic,
+            seed=self.seed,
+            progress_bar=self.progress_bar,
+            desc=name,
+            **kwargs,
+        )
+
+    def write(
+        self, name: str, episodes: Sequence[EpisodeBuffer], algorithm_name: str, details: str, cut: bool = False
+    ) -> minari.MinariDataset:
+        """Write a dataset; ``cut``: its last episode was cut short by the step budget."""
+        env_id = env_id_of(self.env) or "the env"
+        complete = episodes[:-1] if cut else episodes
+        returns = f"{np.mean([np.sum(e.rewards) for e in complete]):.1f}" if complete else "n/a"
+        return write_dataset(
+            self.ids[name],
+            episodes,
+            self.env,
+            algorithm_name=algorithm_name,
+            description=(
+                f"D4RL-style {name!r} dataset of {env_id} (sb3_modap d4rl recipe): {details}; mean return of its"
+                f" {len(complete)} complete episodes: {returns}. {self.description}"
+            ),
+            ref_scores=self.refs,
+            overwrite=self.overwrite,
+            num_episodes_average_score=self.n_eval_episodes,
+        )
+
+
+def _train_behaviour(
+    env_id: str,
+    train_steps: int,
+    checkpoint_freq: int,
+    save_dir: Path,
+    n_eval_episodes: int,
+    deterministic: bool,
+    seed: int,
+    sac_kwargs: dict[str, Any] | None,
+    progress_bar: bool,
+    verbose: int,
+) -> tuple[SAC, list[dict[str, Any]]]:
+    sac_kwargs = dict(sac_kwargs or {})
+    sac_kwargs["buffer_size"] = max(int(sac_kwargs.get("buffer_size", 0)), train_steps)
+    sac_kwargs.setdefault("verbose", 0)
+    model = SAC("MlpPolicy", make_env(env_id), seed=seed, device="cpu", **sac_kwargs)
+    callback = _CheckpointEvaluation(
+        make_env(env_id),
+        checkpoint_freq,
+        save_dir / "checkpoints",
+        n_eval_episodes,
+        deterministic,
+        seed + _EVAL_SEED_OFFSET,
+        verbose,
+    )
+    model.learn(train_steps, callback=callback, progress_bar=progress_bar)
+    model.save(save_dir / "expert.zip")
+    return model, callback.checkpoints
+
+
+def d4rl_recipe(
+    env_id: str,
+    prefix: str,
+    train_steps: int = 1_000_000,
+    n_steps: int = 1_000_000,
+    checkpoint_freq: int | None = None,
+    n_eval_episodes: int = 10,
+    n_trajectories: Sequence[int] = (10, 100),
+    datasets: Sequence[str] = RECIPE_DATASETS,
+    medium_fraction: float = MEDIUM_FRACTION,
+    deterministic: bool = False,
+    seed: int = 0,
+    save_dir: str | Path | None = None,
+    version: int = 0,
+    sac_kwargs: dict[str, Any] | None = None,
+    ref_min_score: float | None = None,
+    ref_max_score: float | None = None,
+    overwrite: bool = False,
+    progress_bar: bool = False,
+    verbose: int = 1,
+) -> dict[str, minari.MinariDataset]:
+    """
+    Make D4RL-style datasets of an environment with an SB3 SAC behaviour policy trained here.
+
+    SAC (``MlpPolicy``) trains for ``train_steps`` steps, saving and evaluating a checkpoint every
+    ``checkpoint_freq`` steps under ``save_dir/checkpoints``. With reference scores ``ref_min``/``ref_max``
+    (D4RL's where known, otherwise the measured mean returns of random actions and of the final policy),
+    the *medium* policy is the first checkpoint whose normalised mean return
+    ``(R - ref_min) / (ref_max - ref_min)`` reaches ``medium_fraction`` (the best checkpoint, with a warning,
+    if none does). The datasets, with ids ``<prefix>/<name>-v<version>``, are:
+
+    - ``random``: uniform random actions, ``n_steps`` transitions;
+    - ``medium``: the medium policy, ``n_steps`` transitions;
+    - ``medium-replay``: the SAC replay buffer up to the medium checkpoint (warm-up random steps included);
+    - ``expert``: the final policy, ``n_steps`` transitions;
+    - ``medium-expert``: ``medium`` followed by ``expert``;
+    - ``medium-<N>traj`` for each ``N`` in ``n_trajectories``: the first ``N`` complete episodes of the medium
+      policy (those of ``medium``, extended by more episodes when it has fewer), NeoRL-style small datasets.
+
+    A summary (returns of every checkpoint, the chosen one, reference scores, ids) is written to
+    ``save_dir/recipe.json``.
+
+    :param env_id: Gymnasium env id with Box observation and action spaces
+    :param prefix: namespace of the datasets, e.g. ``local/hopper``
+    :param train_steps: SAC training budget in env steps
+    :param n_steps: transitions in each of ``random``, ``medium`` and ``expert``
+    :param checkpoint_freq: steps between checkpoints; default ``train_steps // 50``
+    :param n_eval_episodes: episodes per evaluation (random actions, checkpoints, final policy)
+    :param n_trajectories: sizes of the ``medium-<N>traj`` subsets; empty for none
+    :param datasets: which of :data:`RECIPE_DATASETS` to write
+    :param medium_fraction: normalised return that defines the medium policy (D4RL: about 1/3)
+    :param deterministic: collect (and evaluate) with deterministic actions; default stochastic, for coverage
+    :param seed: seed of SAC, the resets and the action sampling
+    :param save_dir: where checkpoints, ``expert.zip``, ``medium.zip`` and ``recipe.json`` go;
+        default ``logs/collect/<env_id>``
+    :param version: version ``K`` of the ids ``<prefix>/<name>-vK``
+    :param sac_kwargs: extra keyword arguments of ``SAC`` (``buffer_size`` is raised to ``train_steps`` so that
+        the replay buffer keeps every transition)
+    :param ref_min_score: reference return of a random policy (give both or neither)
+    :param ref_max_score: reference return of an expert policy
+    :param overwrite: replace existing datasets with the same ids
+    :param progress_bar: show progress bars
+    :param verbose: 0 for no output, 1 to print checkpoints and choices
+    :return: the datasets written, by name (``"medium"``, ``"medium-100traj"``...)
+    """
+    unknown = set(datasets) - set(RECIPE_DATASETS)
+    if unknown:
+        raise ValueError(f"Unknown recipe datasets {sorted(unknown)}; choose among {RECIPE_DATASETS}")
+    checkpoint_freq = checkpoint_freq or max(1, train_steps // 50)
+    if not 1 <= checkpoint_freq <= train_steps:
+        raise ValueError(f"Need 1 <= checkpoint_freq <= train_steps, got {checkpoint_freq} and {train_steps}")
+    if any(n < 1 for n in n_trajectories):
+        raise ValueError(f"n_trajectories must be positive, got {list(n_trajectories)}")
+    names = list(datasets) + [f"medium-{n}traj" for n in sorted(set(n_trajectories))]
+    ids = {name: f"{prefix.rstrip('/')}/{name}-v{version}" for name in names}
+    for dataset_id in ids.values():
+        check_dataset_id(dataset_id, overwrite)
+    env = make_env(env_id)
+    if not isinstance(env.action_space, spaces.Box) or not isinstance(env.observation_space, spaces.Box):
+        raise ValueError(
+            f"The d4rl recipe needs Box observation and action spaces; {env_id} has {env.observation_space} and"
+            f" {env.action_space}"
+        )
+    refs, refs_source = resolve_ref_scores(env_id, ref_min_score, ref_max_score)
+    save_dir = Path(save_dir) if save_dir is not None else Path("logs", "collect", env_id)
+    (save_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+    log = print if verbose > 0 else (lambda *args, **kwargs: None)
+
+    eval_seed = seed + _EVAL_SEED_OFFSET
+    random_returns = evaluate_returns(env, None, n_eval_episodes, seed=eval_seed)
+    log(f"random actions: mean return {random_returns.mean():.1f} +/- {random_returns.std():.1f}")
+    model, checkpoints = _train_behaviour(
+        env_id, train_steps, checkpoint_freq, save_dir, n_eval_episodes, deterministic, seed, sac_kwargs, progress_bar, verbose
+    )
+    expert_returns = evaluate_returns(env, model, n_eval_episodes, deterministic, eval_seed)
+    log(f"final (expert) policy: mean return {expert_returns.mean():.1f} +/- {expert_returns.std():.1f}")
+    if refs is None:
+        refs = (float(random_returns.mean()), float(expert_returns.mean()))
+        refs_source = (
+            "measured by this recipe: ref_min_score is the mean return of uniform random actions and ref_max_score"
+            f" that of the final SAC policy, over {n_eval_episodes} episodes"
+        )
+    medium, reached = _choose_medium(checkpoints, refs, medium_fraction)
+    log(
+        f"medium policy: checkpoint at {medium['timesteps']} steps, mean return {medium['mean_return']:.1f}"
+        f" (normalised {medium['normalized']:.2f}; reference scores {refs[0]:.1f} / {refs[1]:.1f}, {refs_source})"
+    )
+    medium_model = SAC.load(medium["path"], device="cpu")
+    shutil.copyfile(medium["path"], save_dir / "medium.zip")
+
+    mode = "deterministic" if deterministic else "stochastic"
+    recipe = (
+        f"SAC (MlpPolicy) trained for {train_steps} steps with seed {seed}, a checkpoint every {checkpoint_freq} steps"
+        f" evaluated with {mode} actions over {n_eval_episodes} episodes; mean returns: random actions"
+        f" {random_returns.mean():.1f}, medium checkpoint {medium['mean_return']:.1f}, final policy"
+        f" {expert_returns.mean():.1f}. Reference scores {refs[0]:.6g} / {refs[1]:.6g}: {refs_source}."
+    )
+    writer = _RecipeWriter(env, ids, refs, recipe, n_eval_episodes, deterministic, seed, overwrite, progress_bar)
+    if reached:
+        med = f"the checkpoint at {medium['timesteps']} steps, the first with normalised return >= {medium_fraction:.2f}"
+    else:
+        med = f"the best checkpoint ({medium['timesteps']} steps; none reached normalised return {medium_fraction:.2f})"
+    medium_details = f"{mode} actions of the medium SAC policy ({med}, mean return {medium['mean_return']:.1f})"
+    expert_details = f"{mode} actions of the final SAC policy (mean return {expert_returns.mean():.1f})"
+    written = _write_recipe_datasets(
+        writer,
+        model,
+        medium_model,
+        medium["timesteps"],
+        n_steps,
+        datasets,
+        n_trajectories,
+        medium_details,
+        expert_details,
+        log,
+    )
+    summary = {
+        "env_id": env_id,
+        "seed": seed,
+        "train_steps": train_steps,
+        "n_steps": n_steps,
+        "checkpoint_freq": checkpoint_freq,
+        "n_eval_episodes": n_eval_episodes,
+        "deterministic": deterministic,
+        "ref_min_score": refs[0],
+        "ref_max_score": refs[1],
+        "ref_scores_source": refs_source,
+        "random_mean_return": float(random_returns.mean()),
+        "expert_mean_return": float(expert_returns.mean()),
+        "medium_checkpoint": medium,
+        "checkpoints": checkpoints,
+        "datasets": {name: ids[name] for name in written},
+    }
+    (save_dir / "recipe.json").write_text(json.dumps(summary, indent=2))
+    for name, dataset in written.items():
+        log(f"wrote {ids[name]}: {dataset.total_episodes} episodes, {dataset.total_steps} steps")
+    log(f"checkpoints and summary in {save_dir}")
+    env.close()
+    return written
+
+
+def _write_recipe_datasets(
+    writer: _RecipeWriter,
+    model: SAC,
+    medium_model: SAC,
+    medium_timesteps: int,
+    n_steps: int,
+    datasets: Sequence[str],
+    n_trajectories: Sequence[int],
+    medium_details: str,
+    expert_details: str,
+    log: Callable[..., None],
+) -> dict[str, minari.MinariDataset]:
+    written: dict[str, minari.MinariDataset] = {}
+    if "random" in datasets:
+        episodes, cut = writer.run(None, "random", n_steps=n_steps)
+        details = f"{n_steps} steps of uniform random actions"
+        written["random"] = writer.write("random", episodes, "uniform-random", details, cut)
+    medium_episodes: list[EpisodeBuffer] = []
+    medium_cut = False
+    if {"medium", "medium-expert"} & set(datasets) or n_trajectories:
+        medium_episodes, medium_cut = writer.run(medium_model, "medium", n_steps=n_steps)
+    if "medium" in datasets:
+        written["medium"] = writer.write("medium", medium_episodes, "SAC", f"{n_steps} steps of {medium_details}", medium_cut)
+    if "medium-replay" in datasets:
+        assert model.replay_buffer is not None
+        episodes = replay_buffer_episodes(model.replay_buffer, medium_timesteps, model.policy)
+        details = (
+            f"the SAC replay buffer up to the medium checkpoint: {medium_timesteps} transitions,"
+            f" the first {model.learning_starts} of them uniform random warm-up actions"
+        )
+        cut = not model.replay_buffer.dones[medium_timesteps - 1, 0]
+        written["medium-replay"] = writer.write("medium-replay", episodes, "SAC", details, cut)
+    if {"expert", "medium-expert"} & set(datasets):
+        expert_episodes, expert_cut = writer.run(model, "expert", n_steps=n_steps)
+        if "expert" in datasets:
+            details = f"{n_steps} steps of {expert_details}"
+            written["expert"] = writer.write("expert", expert_episodes, "SAC", details, expert_cut)
+        if "medium-expert" in datasets:
+            details = f"{n_steps} steps of {medium_details} followed by {n_steps} steps of {expert_details}"
+            # The medium part's cut episode is not the last one: count it with the complete ones.
+            episodes = medium_episodes + expert_episodes
+            written["medium-expert"] = writer.write("medium-expert", episodes, "SAC", details, expert_cut)
+    complete = medium_episodes[:-1] if medium_cut else list(medium_episodes)
+    next_episode = len(medium_episodes)
+    for n in sorted(set(n_trajectories)):
+        if len(complete) < n:
+            log(
+                f"medium-{n}traj: the medium dataset has {len(complete)} complete episodes,"
+                f" collecting {n - len(complete)} more"
+            )
+            # Continue the medium dataset's reset seeds so that the extra episodes start elsewhere.
+            extra, _ = writer.run(
+                medium_model, f"medium-{n}traj", n_steps=None, n_episodes=n - len(complete), first_episode=next_episode
+            )
+            next_episode += len(extra)
+            complete += extra
+        details = f"the first {n} complete episodes of {medium_details}, a NeoRL-style small dataset"
+        written[f"medium-{n}traj"] = writer.write(f"medium-{n}traj", complete[:n], "SAC", details)
+    return written

@@ -1,0 +1,313 @@
+"""Recurrent (GRU) SAC policy of MoDAP."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy, ContinuousCritic
+from stable_baselines3.common.torch_layers import FlattenExtractor
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.sac.policies import Actor
+from torch import nn
+
+
+class GruEncoder(nn.Module):
+    """
+    Encodes the history into ``z_t = GRU([s_t, a_{t-1}], z_{t-1})``, with ``z_{-1} = 0`` and ``a_{-1} = 0``.
+
+    :param obs_dim: observation size
+    :param action_dim: action size
+    :param hidden_size: GRU hidden size
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden_size: int):
+        super().__init__()
+        self.hidden_size = hidden_size
+        self.gru = nn.GRU(obs_dim + action_dim, hidden_size, batch_first=True)
+
+    def forward(self, observations: th.Tensor, previous_actions: th.Tensor, hidden: th.Tensor) -> th.Tensor:
+        """
+        :param observations: ``(batch, length, obs_dim)``
+        :param previous_actions: ``(batch, length, action_dim)``, the action before each observation
+        :param hidden: ``(batch, hidden_size)``, the state before the first observation
+        :return: ``(batch, length, hidden_size)``, the state after each observation
+        """
+        out, _ = self.gru(th.cat([observations, previous_actions], dim=-1), hidden.unsqueeze(0).contiguous())
+        return out
+
+    def step(self, observation: th.Tensor, previous_action: th.Tensor, hidden: th.Tensor) -> th.Tensor:
+        """One step: ``(batch, obs_dim), (batch, action_dim), (batch, hidden) -> (batch, hidden)``."""
+        return self(observation.unsqueeze(1), previous_action.unsqueeze(1), hidden)[:, 0]
+
+
+def _augmented_space(observation_space: spaces.Box, hidden_size: int) -> spaces.Box:
+    dim = int(np.prod(observation_space.shape)) + hidden_size
+    return spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
+
+
+class RecurrentActor(nn.Module):
+    """
+    Adaptive actor ``pi(a | s_t, z_t)``: a GRU history encoder followed by SB3's tanh-Gaussian SAC ``Actor``.
+
+    :param encoder: the GRU encoder
+    :param actor: SB3 SAC actor acting on ``[s_t, z_t]``
+    """
+
+    optimizer: th.optim.Optimizer
+    encoder: GruEncoder
+    actor: Actor
+
+    def __init__(self, encoder: GruEncoder, actor: Actor):
+        super().__init__()
+        self.encoder = encoder
+        self.actor = actor
+
+    def action_log_prob(self, observations: th.Tensor, latent: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Sampled squashed actions and their log-probabilities for states ``s`` with history encodings ``z``."""
+        flat_obs, flat_latent = observations.reshape(-1, observations.shape[-1]), latent.reshape(-1, latent.shape[-1])
+        actions, log_prob = self.actor.action_log_prob(th.cat([flat_obs, flat_latent], dim=-1))
+        return actions.reshape(*observations.shape[:-1], -1), log_prob.reshape(observations.shape[:-1])
+
+    def act(self, observations: th.Tensor, latent: th.Tensor, deterministic: bool = False) -> th.Tensor:
+        return self.actor(th.cat([observations, latent], dim=-1), deterministic=deterministic)
+
+    def step(
+        self, observation: th.Tensor, previous_action: th.Tensor, hidden: th.Tensor, deterministic: bool = False
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """Update the history with ``s_t`` and act: returns ``(a_t, z_t)``, ``a_t`` in ``[-1, 1]``."""
+        latent = self.encoder.step(observation, previous_action, hidden)
+        return self.act(observation, latent, deterministic), latent
+
+
+class RecurrentCritic(nn.Module):
+    """
+    Twin critics ``Q_i(s_t, a_t, z_t)`` sharing one GRU history encoder of their own (not the actor's).
+
+    :param encoder: the GRU encoder
+    :param critic: SB3 ``ContinuousCritic`` acting on ``[s_t, z_t]`` and the action
+    """
+
+    optimizer: th.optim.Optimizer
+    encoder: GruEncoder
+    critic: ContinuousCritic
+
+    def __init__(self, encoder: GruEncoder, critic: ContinuousCritic):
+        super().__init__()
+        self.encoder = encoder
+        self.critic = critic
+
+    def forward(self, observations: th.Tensor, latent: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """Q-values of every critic: ``(n_critics, *batch_shape)``."""
+        batch_shape = observations.shape[:-1]
+        features = th.cat([observations, latent], dim=-1).reshape(-1, observations.shape[-1] + latent.shape[-1])
+        q_values = self.critic(features, actions.reshape(-1, actions.shape[-1]))
+        return th.stack([q.reshape(batch_shape) for q in q_values])
+
+
+class MlpGruPolicy(BasePolicy):
+    """
+    Recurrent SAC policy of MoDAP: GRU history encoders (separate for the actor and the critics), a tanh-Gaussian
+    actor ``pi(a | s_t, z_t)``, twin critics ``Q(s_t, a_t, z_t)`` and their targets.
+
+    ``predict`` works like sb3-contrib's recurrent policies; its ``state`` is ``(hidden, previous_action)``, with
+    ``hidden`` shaped ``(1, n_envs, gru_hidden_size)`` and ``previous_action`` ``(n_envs, action_dim)`` (squashed).
+
+    :param observation_space: observation space (flat Box)
+    :param action_space: action space (Box)
+    :param lr_schedule: learning rate schedule
+    :param net_arch: hidden layers of the actor and critic MLPs (a list, or a dict with ``pi`` and ``qf``)
+    :param activation_fn: activation of the MLPs
+    :param gru_hidden_size: size of the GRU hidden state ``z``
+    :param log_std_init: initial log-std of the actor
+    :param clip_mean: clip the Gaussian mean of the actor (SB3 SAC's default)
+    :param n_critics: number of critics
+    :param optimizer_class: optimizer of the actor and the critics
+    :param optimizer_kwargs: its keyword arguments, except the learning rate
+    """
+
+    actor: RecurrentActor
+    critic: RecurrentCritic
+    critic_target: RecurrentCritic
+
+    def __init__(
+        self,
+        observation_space: spaces.Box,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        gru_hidden_size: int = 128,
+        log_std_init: float = -3.0,
+        clip_mean: float = 2.0,
+        n_critics: int = 2,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+    ):
+        super().__init__(
+            observation_space,
+            action_space,
+            features_extractor_class=FlattenExtractor,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            squash_output=True,
+            normalize_images=False,
+        )
+        if net_arch is None:
+            net_arch = [256, 256]
+        self.net_arch = net_arch
+        actor_arch, critic_arch = (net_arch["pi"], net_arch["qf"]) if isinstance(net_arch, dict) else (net_arch, net_arch)
+        self.activation_fn = activation_fn
+        self.gru_hidden_size = gru_hidden_size
+        self.log_std_init, self.clip_mean, self.n_critics = log_std_init, clip_mean, n_critics
+        self.obs_dim = int(np.prod(observation_space.shape))
+        self.action_dim = int(np.prod(action_space.shape))
+        self._actor_arch, self._critic_arch = actor_arch, critic_arch
+        self._build(lr_schedule)
+
+    def _encoder(self) -> GruEncoder:
+        return GruEncoder(self.obs_dim, self.action_dim, self.gru_hidden_size)
+
+    def make_actor(self) -> RecurrentActor:
+        space = _augmented_space(self.observation_space, self.gru_hidden_size)  # type: ignore[arg-type]
+        actor = Actor(
+            space,
+            self.action_space,  # type: ignore[arg-type]
+            net_arch=self._actor_arch,
+            features_extractor=FlattenExtractor(space),
+            features_dim=space.shape[0],
+            activation_fn=self.activation_fn,
+            log_std_init=self.log_std_init,
+            clip_mean=self.clip_mean,
+            normalize_images=False,
+        )
+        return RecurrentActor(self._encoder(), actor).to(self.device)
+
+    def make_critic(self) -> RecurrentCritic:
+        space = _augmented_space(self.observation_space, self.gru_hidden_size)  # type: ignore[arg-type]
+        critic = ContinuousCritic(
+            space,
+            self.action_space,  # type: ignore[arg-type]
+            net_arch=self._critic_arch,
+            features_extractor=FlattenExtractor(space),
+            features_dim=space.shape[0],
+            activation_fn=self.activation_fn,
+            normalize_images=False,
+            n_critics=self.n_critics,
+            share_features_extractor=False,
+        )
+        return RecurrentCritic(self._encoder(), critic).to(self.device)
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        self.actor = self.make_actor()
+        self.actor.optimizer = self.optimizer_class(self.actor.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
+        self.critic = self.make_critic()
+        self.critic_target = self.make_critic()
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.critic.optimizer = self.optimizer_class(self.critic.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
+        self.critic_target.train(False)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            dict(
+                net_arch=self.net_arch,
+                activation_fn=self.activation_fn,
+                gru_hidden_size=self.gru_hidden_size,
+                log_std_init=self.log_std_init,
+                clip_mean=self.clip_mean,
+                n_critics=self.n_critics,
+                lr_schedule=self._dummy_schedule,
+                optimizer_class=self.optimizer_class,
+                optimizer_kwargs=self.optimizer_kwargs,
+            )
+        )
+        for key in ("features_extractor_class", "features_extractor_kwargs", "normalize_images", "squash_output"):
+            data.pop(key, None)
+        return data
+
+    def set_training_mode(self, mode: bool) -> None:
+        self.actor.train(mode)
+        self.critic.train(mode)
+        self.training = mode
+
+    # ------------------------------------------------------------------ action scaling in torch
+    def scale_action_tensor(self, action: th.Tensor) -> th.Tensor:
+        """From the env's units to ``[-1, 1]`` (clipped: dataset actions may sit on or past the bounds)."""
+        low, high = self._bounds(action)
+        return (2.0 * (action - low) / (high - low) - 1.0).clamp(-1.0, 1.0)
+
+    def unscale_action_tensor(self, scaled_action: th.Tensor) -> th.Tensor:
+        """From ``[-1, 1]`` to the env's units."""
+        low, high = self._bounds(scaled_action)
+        return low + 0.5 * (scaled_action + 1.0) * (high - low)
+
+    def _bounds(self, like: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        assert isinstance(self.action_space, spaces.Box)
+        return (
+            th.as_tensor(self.action_space.low, device=like.device, dtype=like.dtype).reshape(-1),
+            th.as_tensor(self.action_space.high, device=like.device, dtype=like.dtype).reshape(-1),
+        )
+
+    # ------------------------------------------------------------------ acting
+    def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        return self._predict(obs, deterministic=deterministic)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        """Act from a zero history (each call a new episode); use :meth:`predict` with ``state`` to carry it."""
+        obs = th.as_tensor(observation).float().reshape(-1, self.obs_dim)
+        hidden = th.zeros(len(obs), self.gru_hidden_size, device=obs.device)
+        previous = th.zeros(len(obs), self.action_dim, device=obs.device)
+        return self.actor.step(obs, previous, hidden, deterministic)[0]
+
+    def initial_state(self, n_envs: int) -> tuple[np.ndarray, np.ndarray]:
+        """The state at an episode start: zero history and zero previous action."""
+        return (
+            np.zeros((1, n_envs, self.gru_hidden_size), dtype=np.float32),
+            np.zeros((n_envs, self.action_dim), dtype=np.float32),
+        )
+
+    def predict(  # type: ignore[override]
+        self,
+        observation: np.ndarray,
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+        """
+        Action from an observation and the recurrent state, as in sb3-contrib's recurrent policies.
+
+        :param observation: one observation, or a batch of them (one per env of a VecEnv)
+        :param state: ``(hidden, previous_action)`` returned by the last call, ``None`` at the start
+        :param episode_start: whether each observation starts a new episode (its state is reset)
+        :param deterministic: the mean action instead of a sample
+        :return: the action(s) in the env's units and the next state
+        """
+        self.set_training_mode(False)
+        obs_tensor, vectorized_env = self.obs_to_tensor(observation)
+        obs_tensor = obs_tensor.float().reshape(-1, self.obs_dim)  # type: ignore[union-attr]
+        n_envs = obs_tensor.shape[0]
+        if state is None:
+            state = self.initial_state(n_envs)
+        if episode_start is None:
+            episode_start = np.zeros(n_envs, dtype=bool)
+        hidden_np, previous_np = state[0], state[1]
+        if hidden_np.shape != (1, n_envs, self.gru_hidden_size) or previous_np.shape != (n_envs, self.action_dim):
+            raise ValueError(
+                f"state must be (hidden (1, {n_envs}, {self.gru_hidden_size}), previous_action ({n_envs}, {self.action_dim})) "
+                f"as returned by predict, got shapes {hidden_np.shape} and {previous_np.shape}"
+            )
+        with th.no_grad():
+            keep = 1.0 - th.as_tensor(np.asarray(episode_start, dtype=np.float32).reshape(n_envs, 1), device=self.device)
+            hidden = th.as_tensor(hidden_np[0], dtype=th.float32, device=self.device) * keep
+            previous = th.as_tensor(previous_np, dtype=th.float32, device=self.device) * keep
+            scaled_action, hidden = self.actor.step(obs_tensor, previous, hidden, deterministic)
+        scaled = scaled_action.cpu().numpy()
+        next_state = (hidden.cpu().numpy()[None], scaled.astype(np.float32))
+        actions = self.unscale_action(scaled).reshape((-1, *(self.action_space.shape or ())))
+        if not vectorized_env:
+            actions = actions.squeeze(axis=0)
+        return actions, next_state

@@ -1,0 +1,125 @@
+"""The diversity regularisers: the MI loss against values worked by hand, its gradients, names and settings."""
+
+from __future__ import annotations
+
+import math
+import pickle
+
+import numpy as np
+import pytest
+import torch as th
+
+from helpers import ACT_DIM, OBS_DIM, constant_ensemble, make_policy, make_start
+from sb3_modap.common.diversity import DiversityRegularizer, MutualInformationRegularizer, make_diversity_regularizer
+from sb3_modap.common.dynamics import DynamicsEnsemble
+from sb3_modap.common.termination import never_terminate
+
+K = 3
+
+
+def gaussian_ensemble(deltas: np.ndarray, logstd: float) -> tuple[DynamicsEnsemble, float]:
+    """Elites predicting a constant normalised mean each and one shared std; returns it with that std."""
+    ensemble = constant_ensemble(deltas, np.zeros(len(deltas)), elites=list(range(len(deltas))))
+    with th.no_grad():
+        ensemble.output_layer.bias[:, 0, OBS_DIM + 1 :] = logstd
+        ensemble.min_logstd.fill_(-10.0)
+        ensemble.max_logstd.fill_(2.0)
+        _, out_logstd = ensemble.forward_normalized(th.zeros(1, OBS_DIM), th.zeros(1, ACT_DIM))
+    sigma = float(out_logstd.exp()[0, 0, 0])
+    assert th.allclose(out_logstd.exp(), th.tensor(sigma)), "one std for every member and dimension"
+    return ensemble, sigma
+
+
+def mi_loss(ensemble: DynamicsEnsemble, n_starts: int, seed: int = 0) -> tuple[th.Tensor, dict[str, float]]:
+    th.manual_seed(seed)
+    start = make_start(th.zeros(n_starts, OBS_DIM), seed=seed)
+    return MutualInformationRegularizer(rollout_length=K).loss(ensemble, make_policy(), start, never_terminate)
+
+
+def test_identical_models_give_zero_loss() -> None:
+    ensemble, _ = gaussian_ensemble(np.tile([0.3, -0.2, 0.1], (3, 1)), logstd=-1.0)
+    loss, stats = mi_loss(ensemble, 64)
+    # the posterior is uniform: -log(1/n) - log n = 0
+    assert abs(loss.item()) < 1e-5
+    assert stats["diversity_loss"] == pytest.approx(loss.item())
+
+
+def test_two_models_match_the_closed_form() -> None:
+    # means differing by delta in one dimension, shared std sigma: for k steps the log-likelihood ratio of the other
+    # model is -k delta^2 / (2 sigma^2) + (delta / sigma) sqrt(k) Z, Z ~ N(0, 1), so
+    # L_MI = E[softplus(-k delta^2 / (2 sigma^2) + (delta / sigma) sqrt(k) Z)] - log 2
+    delta = 0.5
+    ensemble, sigma = gaussian_ensemble(np.array([[0.0, 0.0, 0.0], [delta, 0.0, 0.0]]), logstd=-0.7)
+    loss, stats = mi_loss(ensemble, 20000)
+    z = np.random.default_rng(0).normal(size=2_000_000)
+    ratio = -K * delta**2 / (2 * sigma**2) + (delta / sigma) * math.sqrt(K) * z
+    expected = np.logaddexp(0.0, ratio).mean() - math.log(2)
+    assert loss.item() == pytest.approx(expected, abs=0.01)
+    # accuracy: the generating model is the most probable when the ratio is negative
+    assert stats["posterior_accuracy"] == pytest.approx((ratio < 0).mean(), abs=0.01)
+
+
+def test_sharp_distinct_models_saturate_at_minus_log_n() -> None:
+    # the regime measured on MuJoCo data: tiny stds next to the elites' differences identify every rollout
+    ensemble, _ = gaussian_ensemble(np.eye(3), logstd=-6.0)
+    loss, stats = mi_loss(ensemble, 128)
+    assert loss.item() == pytest.approx(-math.log(3), abs=1e-4)
+    assert stats["posterior_accuracy"] == 1.0
+
+
+def test_gradients_reach_the_elites_not_the_policy() -> None:
+    th.manual_seed(0)
+    ensemble = DynamicsEnsemble(OBS_DIM, ACT_DIM, n_init_models=4, n_models=3, net_arch=[16], device="cpu")
+    ensemble.obs_low.fill_(-10.0), ensemble.obs_high.fill_(10.0)
+    ensemble.reward_low.fill_(-10.0), ensemble.reward_high.fill_(10.0)
+    ensemble.elite_indices.copy_(th.tensor([0, 1, 3]))
+    policy = make_policy()
+    loss, _ = MutualInformationRegularizer(rollout_length=K).loss(
+        ensemble, policy, make_start(th.randn(32, OBS_DIM)), never_terminate
+    )
+    loss.backward()
+    member_grad = ensemble.output_layer.weight.grad.abs().sum(dim=(1, 2))
+    assert (member_grad[[0, 1, 3]] > 0).all() and member_grad[2] == 0  # the non-elite member is untouched
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in policy.parameters())
+
+
+def test_steps_after_termination_do_not_count() -> None:
+    ensemble, _ = gaussian_ensemble(np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]]), logstd=-0.7)
+    start, policy = make_start(th.zeros(4000, OBS_DIM)), make_policy()
+    th.manual_seed(0)
+    always = MutualInformationRegularizer(rollout_length=1).loss(ensemble, policy, start, never_terminate)[0]
+
+    def terminate_at_once(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        return th.ones(next_obs.shape[:-1], dtype=th.bool)
+
+    th.manual_seed(0)
+    first_step_only = MutualInformationRegularizer(rollout_length=4).loss(ensemble, policy, start, terminate_at_once)[0]
+    # terminated after its first step, a 4-step rollout scores as a 1-step one
+    assert first_step_only.item() == pytest.approx(always.item(), abs=1e-5)
+
+
+def test_make_diversity_regularizer_names() -> None:
+    assert isinstance(make_diversity_regularizer("mi"), MutualInformationRegularizer)
+    assert isinstance(make_diversity_regularizer("Mutual_Information"), MutualInformationRegularizer)
+    assert make_diversity_regularizer(None) is None and make_diversity_regularizer("maple") is None
+    custom = MutualInformationRegularizer(log_prob_clip=5.0)
+    assert make_diversity_regularizer(custom) is custom
+    assert make_diversity_regularizer("mi", obs_clip_margin=0.3).obs_clip_margin == 0.3  # type: ignore[union-attr]
+    with pytest.raises(ValueError, match="Unknown diversity_regularizer 'entropy'"):
+        make_diversity_regularizer("entropy")
+
+
+def test_old_margin_name_still_works() -> None:
+    with pytest.warns(DeprecationWarning, match="obs_clip_margin"):
+        regularizer = MutualInformationRegularizer(obs_margin=0.2)
+    assert regularizer.obs_clip_margin == 0.2
+    # a regulariser pickled by 0.1.0 (in a saved zip) has the old attribute name
+    old = MutualInformationRegularizer()
+    old.__dict__ = {"rollout_length": None, "log_prob_clip": 100.0, "obs_margin": 0.25}
+    restored = pickle.loads(pickle.dumps(old))
+    assert restored.obs_clip_margin == 0.25 and "obs_margin" not in restored.get_settings()
+
+
+def test_custom_regularizer_is_abstract() -> None:
+    with pytest.raises(TypeError):
+        DiversityRegularizer()  # type: ignore[abstract]
