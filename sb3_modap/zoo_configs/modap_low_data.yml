@@ -21,7 +21,7 @@ Pendulum-v1:
   rollout_freq: 250
   real_ratio: 0.05
   diversity_regularizer: mi
-  diversity_coef: 1.0
+  diversity_coef: 1.5
   diversity_batch_size: 256
   model_update_steps: 10
   policy_kwargs:
@@ -48,7 +48,7 @@ Hopper-v5:
   rollout_freq: 1000
   real_ratio: 0.05
   diversity_regularizer: mi
-  diversity_coef: 1.0
+  diversity_coef: 1.5
   model_update_steps: 50
   policy_kwargs:
     net_arch: [256, 256]
@@ -73,7 +73,7 @@ HalfCheetah-v5:
   rollout_freq: 1000
   real_ratio: 0.05
   diversity_regularizer: mi
-  diversity_coef: 1.0
+  diversity_coef: 1.5
   model_update_steps: 50
   policy_kwargs:
     net_arch: [256, 256]
@@ -98,7 +98,7 @@ Walker2d-v5:
   rollout_freq: 1000
   real_ratio: 0.05
   diversity_regularizer: mi
-  diversity_coef: 1.0
+  diversity_coef: 1.5
   model_update_steps: 50
   policy_kwargs:
     net_arch: [256, 256]

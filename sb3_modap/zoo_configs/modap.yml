@@ -18,7 +18,7 @@ Pendulum-v1:
   rollout_freq: 250
   real_ratio: 0.05
   diversity_regularizer: mi
-  diversity_coef: 1.0
+  diversity_coef: 1.5
   diversity_batch_size: 256
   model_update_steps: 10
   policy_kwargs:
@@ -28,8 +28,10 @@ Pendulum-v1:
     net_arch: [64, 64]
     max_epochs: 30
 
-# D4RL-style Minari datasets, with the paper's settings (5 of 7 models, k = 5, real ratio 0.05).
-Hopper-v5:
+# D4RL-style Minari datasets, with the paper's settings (5 of 7 models, k = 5, real ratio 0.05). The entries of the
+# other Gymnasium MuJoCo envs with a Minari mujoco/<env>/medium-v0 dataset reuse them (<<: *d4rl) and change the
+# dataset; the paper has no results on those envs, so their settings are a starting point, not tuned ones.
+Hopper-v5: &d4rl
   n_timesteps: !!float 1e6
   policy: MlpGruPolicy
   dataset: mujoco/hopper/medium-v0
@@ -45,7 +47,7 @@ Hopper-v5:
   rollout_freq: 1000
   real_ratio: 0.05
   diversity_regularizer: mi
-  diversity_coef: 1.0
+  diversity_coef: 1.5
   model_update_steps: 50
   policy_kwargs:
     net_arch: [256, 256]
@@ -70,7 +72,7 @@ HalfCheetah-v5:
   rollout_freq: 1000
   real_ratio: 0.05
   diversity_regularizer: mi
-  diversity_coef: 1.0
+  diversity_coef: 1.5
   model_update_steps: 50
   policy_kwargs:
     net_arch: [256, 256]
@@ -95,7 +97,7 @@ Walker2d-v5:
   rollout_freq: 1000
   real_ratio: 0.05
   diversity_regularizer: mi
-  diversity_coef: 1.0
+  diversity_coef: 1.5
   model_update_steps: 50
   policy_kwargs:
     net_arch: [256, 256]
@@ -103,3 +105,40 @@ Walker2d-v5:
   dynamics_kwargs:
     net_arch: [200, 200, 200, 200]
     max_epochs: null
+
+Ant-v5:
+  <<: *d4rl
+  dataset: mujoco/ant/medium-v0
+
+Humanoid-v5:
+  <<: *d4rl
+  dataset: mujoco/humanoid/medium-v0
+
+HumanoidStandup-v5:
+  <<: *d4rl
+  dataset: mujoco/humanoidstandup/medium-v0
+
+Swimmer-v5:
+  <<: *d4rl
+  dataset: mujoco/swimmer/medium-v0
+
+# Short-horizon or simple tasks: the same settings, fewer gradient steps.
+InvertedPendulum-v5:
+  <<: *d4rl
+  n_timesteps: !!float 2e5
+  dataset: mujoco/invertedpendulum/medium-v0
+
+InvertedDoublePendulum-v5:
+  <<: *d4rl
+  n_timesteps: !!float 2e5
+  dataset: mujoco/inverteddoublependulum/medium-v0
+
+Reacher-v5:
+  <<: *d4rl
+  n_timesteps: !!float 2e5
+  dataset: mujoco/reacher/medium-v0
+
+Pusher-v5:
+  <<: *d4rl
+  n_timesteps: !!float 2e5
+  dataset: mujoco/pusher/medium-v0
