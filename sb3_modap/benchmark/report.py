@@ -1,0 +1,180 @@
+"""A suite's outputs from its job results: ``table.md``, ``curves.png`` and, for a sweep, ``sweep.png``."""
+
+from __future__ import annotations
+
+import os
+from collections import defaultdict
+from typing import Any
+
+import numpy as np
+
+from sb3_modap.benchmark.spec import METHOD_LABELS, point_label
+
+
+def _score(point: dict[str, Any]) -> float:
+    """A curve point's normalised score, or its return for a dataset without reference scores."""
+    score = point.get("normalized_score")
+    return float(point["mean_return"] if score is None else score)
+
+
+def _has_scores(results: list[dict[str, Any]]) -> bool:
+    return any(r.get("final_score") is not None for r in results if r.get("status") == "done")
+
+
+def _groups(results: list[dict[str, Any]]) -> dict[tuple[str, str, str], list[dict[str, Any]]]:
+    """The finished results by (dataset, sweep point, method), in the order they come."""
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
+    for result in results:
+        if result.get("status") == "done":
+            groups[(result["dataset"], point_label(result.get("point") or {}), result["method"])].append(result)
+    return groups
+
+
+def _mean_std(values: list[float]) -> str:
+    return f"{np.mean(values):.1f} ± {np.std(values):.1f}"
+
+
+def write_table(results: list[dict[str, Any]], path: str) -> str:
+    """
+    ``table.md``: the final normalised score, mean ± std over seeds (population std), per dataset, sweep point and
+    method, with the number of seeds, gradient steps, updates/s and wall time; then the failed jobs and their errors.
+
+    :param results: the job results (:func:`~sb3_modap.benchmark.runner.run_suite`)
+    :param path: the file to write
+    :return: the markdown text
+    """
+    metric = "normalised score" if _has_scores(results) else "return (no reference scores)"
+    sweep = any(result.get("point") for result in results)
+    head = ["dataset", *(["sweep point"] if sweep else []), "method", f"final {metric}", "seeds", "steps"]
+    lines = [
+        f"| {' | '.join([*head, 'updates/s', 'wall (s)'])} |",
+        f"| {' | '.join(['---'] * (len(head) + 2))} |",
+    ]
+    for (dataset, point, method), group in _groups(results).items():
+        finals = [r["final_score"] if r.get("final_score") is not None else r["final_return"] for r in group]
+        steps = sorted({r["steps"] for r in group})
+        rates = [r["updates_per_s"] for r in group if r.get("updates_per_s")]
+        cells = [f"`{dataset}`", *([point] if sweep else []), METHOD_LABELS.get(method, method), _mean_std(finals)]
+        cells += [str(len(group)), "/".join(map(str, steps)), f"{np.mean(rates):.1f}" if rates else "n/a"]
+        cells.append(f"{np.mean([r['wall_s'] for r in group]):.0f}")
+        lines.append(f"| {' | '.join(cells)} |")
+    failed = [r for r in results if r.get("status") != "done"]
+    if failed:
+        lines += ["", f"{len(failed)} failed job(s) (rerun the same command to retry them):", ""]
+        lines += [f"- `{r['job_id']}`: {str(r.get('error', 'unknown error')).splitlines()[0]}" for r in failed]
+    text = "\n".join(lines) + "\n"
+    with open(path, "w") as file:
+        file.write(text)
+    return text
+
+
+def _figure(n_panels: int, width: float = 5.0, height: float = 3.6) -> tuple[Any, list[Any]]:
+    # a Figure without pyplot: no global backend is chosen, nothing opens a window
+    from matplotlib.figure import Figure
+
+    cols = min(n_panels, 3)
+    rows = -(-n_panels // cols)
+    figure = Figure(figsize=(width * cols, height * rows), layout="constrained")
+    axes = figure.subplots(rows, cols, squeeze=False).ravel().tolist()
+    for axis in axes[n_panels:]:
+        axis.set_visible(False)
+    return figure, axes[:n_panels]
+
+
+def plot_curves(results: list[dict[str, Any]], path: str) -> None:
+    """
+    ``curves.png``: normalised score against gradient steps, mean ± std over seeds per method (and sweep point),
+    one panel per dataset (steps where every seed was evaluated).
+
+    :param results: the job results
+    :param path: the image to write
+    """
+    groups = _groups(results)
+    datasets = list(dict.fromkeys(dataset for dataset, _, _ in groups))
+    if not datasets:
+        return
+    figure, axes = _figure(len(datasets))
+    ylabel = "normalised score" if _has_scores(results) else "return"
+    for axis, dataset in zip(axes, datasets):
+        for (group_dataset, point, method), group in groups.items():
+            if group_dataset != dataset:
+                continue
+            common = sorted(set.intersection(*({p["step"] for p in r["curve"]} for r in group)))
+            by_step = [[_score(next(p for p in r["curve"] if p["step"] == step)) for r in group] for step in common]
+            mean, std = np.mean(by_step, axis=1), np.std(by_step, axis=1)
+            label = " ".join(
+                filter(
+                    None, [METHOD_LABELS.get(method, method), point, f"({len(group)} seed{'s' if len(group) != 1 else ''})"]
+                )
+            )
+            (line,) = axis.plot(common, mean, label=label)
+            axis.fill_between(common, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        axis.set_title(dataset)
+        axis.set_xlabel("gradient steps")
+        axis.set_ylabel(ylabel)
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize="small")
+    figure.savefig(path, dpi=120)
+
+
+def plot_sweep(results: list[dict[str, Any]], path: str) -> bool:
+    """
+    ``sweep.png`` (the paper's Fig. 1): final score (mean ± std over seeds) against the rollout length ``k``, one
+    line per value of the other swept settings (``n_models``: one line per ``n``), one panel per dataset and method.
+    Without ``rollout_length`` in the sweep, the last swept setting is on the x axis.
+
+    :param results: the job results
+    :param path: the image to write
+    :return: whether there was a sweep to plot
+    """
+    done = [r for r in results if r.get("status") == "done" and r.get("point")]
+    if not done:
+        return False
+    keys = list(done[0]["point"])
+    x_key = "rollout_length" if "rollout_length" in keys else keys[-1]
+    line_keys = [key for key in keys if key != x_key]
+    panels = list(dict.fromkeys((r["dataset"], r["method"]) for r in done))
+    figure, axes = _figure(len(panels))
+    ylabel = "final normalised score" if _has_scores(results) else "final return"
+    for axis, (dataset, method) in zip(axes, panels):
+        lines: dict[str, dict[Any, list[float]]] = defaultdict(lambda: defaultdict(list))
+        for r in done:
+            if (r["dataset"], r["method"]) == (dataset, method):
+                label = " ".join(f"{key}={r['point'][key]}" for key in line_keys) or method
+                lines[label][r["point"][x_key]].append(
+                    r["final_score"] if r.get("final_score") is not None else r["final_return"]
+                )
+        xs_all = sorted({x for by_x in lines.values() for x in by_x})
+        if all(isinstance(x, (int, float)) for x in xs_all):
+            axis.set_xticks(xs_all)
+        for label, by_x in lines.items():
+            xs = sorted(by_x)
+            means = [np.mean(by_x[x]) for x in xs]
+            stds = [np.std(by_x[x]) for x in xs]
+            axis.errorbar(xs, means, yerr=stds, marker="o", capsize=3, label=label)
+        axis.set_title(f"{dataset}: {METHOD_LABELS.get(method, method)}")
+        axis.set_xlabel("rollout length k" if x_key == "rollout_length" else x_key)
+        axis.set_ylabel(ylabel)
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize="small")
+    figure.savefig(path, dpi=120)
+    return True
+
+
+def write_reports(results: list[dict[str, Any]], results_dir: str) -> list[str]:
+    """
+    Write ``table.md``, ``curves.png`` and (for a sweep) ``sweep.png`` into ``results_dir``.
+
+    :param results: the job results
+    :param results_dir: the suite's results folder
+    :return: the paths written
+    """
+    os.makedirs(results_dir, exist_ok=True)
+    paths = [os.path.join(results_dir, "table.md")]
+    write_table(results, paths[0])
+    if _groups(results):
+        paths.append(os.path.join(results_dir, "curves.png"))
+        plot_curves(results, paths[-1])
+    if plot_sweep(results, os.path.join(results_dir, "sweep.png")):
+        paths.append(os.path.join(results_dir, "sweep.png"))
+    return paths

@@ -1,0 +1,300 @@
+"""What a benchmark suite runs: the protocols, the methods, the sweep grid, the jobs and their shared ensembles."""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import inspect
+import itertools
+import json
+import os
+import re
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+# Constructor settings of each protocol, on top of MoDAP's defaults; with the gradient steps and evaluation grid.
+# "paper": the paper's D4RL settings (MoDAP's defaults, written out so that a change of default does not move the
+# preset), for GPUs. "cpu": the reduced sizes of benchmarks/modap_vs_maple.py, whose throughput was measured on
+# 2 CPU cores. "tiny": seconds per job, to check a set-up end to end. The regulariser's own settings
+# (diversity_coef, ...) stay MoDAP's defaults in all three.
+PROTOCOLS: dict[str, dict[str, Any]] = {
+    "paper": dict(
+        steps=1_000_000,
+        eval_freq=10_000,
+        eval_episodes=10,
+        kwargs=dict(
+            n_models=5, n_init_models=7, rollout_length=5, rollout_batch_size=50_000, rollout_freq=1000,
+            real_ratio=0.05, batch_size=256, learning_rate=3e-4, diversity_batch_size=1000,
+            model_update_steps=50, policy_kwargs=dict(net_arch=[256, 256], gru_hidden_size=128),
+            dynamics_kwargs=dict(net_arch=[200, 200, 200, 200]),
+        ),
+    ),
+    "cpu": dict(
+        steps=30_000,
+        eval_freq=3_000,
+        eval_episodes=5,
+        kwargs=dict(
+            n_models=5, n_init_models=7, rollout_length=5, rollout_batch_size=5000, rollout_freq=250,
+            real_ratio=0.05, batch_size=256, diversity_batch_size=256, model_update_steps=20,
+            policy_kwargs=dict(net_arch=[128, 128], gru_hidden_size=64),
+            dynamics_kwargs=dict(net_arch=[200, 200, 200, 200], max_epochs=30),
+        ),
+    ),
+    "tiny": dict(
+        steps=200,
+        eval_freq=100,
+        eval_episodes=2,
+        kwargs=dict(
+            n_models=2, n_init_models=3, rollout_length=3, rollout_batch_size=256, rollout_freq=50, batch_size=32,
+            diversity_batch_size=64, model_update_steps=2, policy_kwargs=dict(net_arch=[32], gru_hidden_size=8),
+            dynamics_kwargs=dict(net_arch=[32], max_epochs=2),
+        ),
+    ),
+}  # fmt: skip
+
+# --methods: the constructor arguments each method sets (and that -params / --sweep may not change)
+METHODS: dict[str, dict[str, Any]] = {
+    "mi": dict(diversity_regularizer="mi", uncertainty_penalty=0.0),  # MoDAP
+    "none": dict(diversity_regularizer=None, uncertainty_penalty=0.0),  # frozen models, no penalty (the ablation)
+    "maple": dict(diversity_regularizer=None, uncertainty_penalty=0.25),  # MAPLE: frozen models, MOPO-style penalty
+}
+METHOD_LABELS = {"mi": "MoDAP (mi)", "none": "frozen models (none)", "maple": "MAPLE-mode (maple)"}
+
+# the constructor arguments that make an ensemble: jobs agreeing on them (and on the dataset) share one
+ENSEMBLE_KEYS = ("n_models", "n_init_models", "dynamics_kwargs")
+# set by the suite itself, not by -params or --sweep
+_RESERVED = ("policy", "env", "dataset", "seed", "dynamics", "device", "verbose", "tensorboard_log", "_init_setup_model")
+
+
+def constructor_arguments() -> list[str]:
+    """The keyword arguments ``MoDAP(...)`` accepts."""
+    from sb3_modap import MoDAP
+
+    return [name for name in inspect.signature(MoDAP).parameters if name != "self"]
+
+
+def _check_keys(keys: list[str], origin: str) -> None:
+    valid = set(constructor_arguments()) - set(_RESERVED)
+    for key in keys:
+        if key in _RESERVED:
+            raise ValueError(f"{origin} sets {key!r}, which the benchmark sets itself (use --datasets, --seeds, --device)")
+        if key not in valid:
+            raise ValueError(f"{origin} sets {key!r}, which is not an argument of MoDAP: use one of {sorted(valid)}")
+
+
+def _literal(text: str) -> Any:
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text  # a bare word: a string
+
+
+def parse_sweep(items: list[str] | None) -> list[dict[str, Any]]:
+    """
+    The grid of ``--sweep key=v1,v2 key2=w1,w2``: every combination, in order (the last key varies fastest).
+
+    :param items: ``key=comma-separated values`` strings (values are Python literals, bare words are strings)
+    :return: one dict of overrides per grid point (``[{}]`` without a sweep)
+    """
+    if not items:
+        return [{}]
+    axes: dict[str, list[Any]] = {}
+    for item in items:
+        key, sep, values = item.partition("=")
+        if not sep or not key or not values:
+            raise ValueError(f"--sweep takes key=v1,v2,... items, got {item!r}")
+        if key in axes:
+            raise ValueError(f"--sweep gives {key!r} twice")
+        axes[key] = [_literal(value) for value in values.split(",")]
+    _check_keys(list(axes), "--sweep")
+    return [dict(zip(axes, combination)) for combination in itertools.product(*axes.values())]
+
+
+def canonical(value: Any) -> str:
+    """A stable text of a settings value (``repr`` for what JSON cannot hold, e.g. an activation class)."""
+    return json.dumps(value, sort_keys=True, default=repr)
+
+
+def slug(text: str) -> str:
+    """``text`` as a file-name part: ``local/hopper/medium-v0`` -> ``local-hopper-medium-v0``."""
+    return re.sub(r"[^A-Za-z0-9._=,-]+", "-", text).strip("-")
+
+
+def point_label(point: dict[str, Any]) -> str:
+    """``{"n_models": 5, "rollout_length": 1}`` -> ``"n_models=5 rollout_length=1"`` (``""`` without a sweep)."""
+    return " ".join(f"{key}={value}" for key, value in point.items())
+
+
+@dataclass
+class EnsembleSpec:
+    """
+    One shared, pre-trained dynamics ensemble.
+
+    :param dataset: the Minari dataset id it is fitted on
+    :param kwargs: its constructor arguments (``n_models``, ``n_init_models``, ``dynamics_kwargs``)
+    :param path: where it is saved (``DynamicsEnsemble.save``); a sidecar ``.json`` holds the fit summary
+    :param seed: the seed of the fit
+    :param device: torch device of the fit
+    """
+
+    dataset: str
+    kwargs: dict[str, Any]
+    path: str
+    seed: int = 0
+    device: str = "auto"
+
+
+@dataclass
+class JobSpec:
+    """
+    One job of a suite: a method, a seed and a sweep point on a dataset.
+
+    :param job_id: its name: the JSON is ``<results_dir>/jobs/<job_id>.json``, the checkpoint ``<results_dir>/jobs/<job_id>/``
+    :param dataset: the Minari dataset id (the evaluation env is recovered from it)
+    :param method: a key of :data:`METHODS`
+    :param seed: the seed of the run
+    :param kwargs: every ``MoDAP`` constructor argument the suite sets (protocol, ``-params``, sweep point, method)
+    :param steps: policy gradient steps
+    :param eval_freq: evaluate (and checkpoint) every this many gradient steps
+    :param eval_episodes: episodes per evaluation
+    :param results_dir: the suite's results folder
+    :param point: the sweep point's overrides (empty without a sweep)
+    :param ensemble: path of the shared pre-trained ensemble (``None``: the job fits its own)
+    :param device: torch device
+    :param protocol: the protocol the settings started from
+    :param checkpoint_freq: checkpoint at the first evaluation this many gradient steps after the last checkpoint
+        (``None``: at every evaluation)
+    """
+
+    job_id: str
+    dataset: str
+    method: str
+    seed: int
+    kwargs: dict[str, Any]
+    steps: int
+    eval_freq: int
+    eval_episodes: int
+    results_dir: str
+    point: dict[str, Any] = field(default_factory=dict)
+    ensemble: str | None = None
+    device: str = "auto"
+    protocol: str = "custom"
+    checkpoint_freq: int | None = None
+
+    @property
+    def checkpoint_every(self) -> int:
+        return self.checkpoint_freq or self.eval_freq
+
+    @property
+    def result_path(self) -> str:
+        return os.path.join(self.results_dir, "jobs", self.job_id + ".json")
+
+    @property
+    def checkpoint_dir(self) -> str:
+        return os.path.join(self.results_dir, "jobs", self.job_id)
+
+    def settings(self) -> dict[str, Any]:
+        """The job's settings as JSON values (``repr`` for the others)."""
+        return json.loads(canonical({key: value for key, value in asdict(self).items() if key != "results_dir"}))
+
+
+def build_suite(
+    datasets: list[str],
+    methods: list[str],
+    seeds: list[int],
+    results_dir: str,
+    protocol: str = "cpu",
+    params: dict[str, Any] | None = None,
+    sweep: list[dict[str, Any]] | None = None,
+    steps: int | None = None,
+    eval_freq: int | None = None,
+    eval_episodes: int | None = None,
+    device: str = "auto",
+    ensemble_seed: int = 0,
+    checkpoint_freq: int | None = None,
+) -> tuple[list[JobSpec], list[EnsembleSpec]]:
+    """
+    The jobs of a suite and the ensembles they share, in order (dataset, sweep point, method, seed).
+
+    Settings are layered: the protocol's, then ``params``, then the sweep point, then the method's (a key the
+    method sets may not come from ``params`` or the sweep). Where ``n_models`` exceeds ``n_init_models`` and
+    ``n_init_models`` was not given, ``n_init_models = n_models + 2`` (the paper's 5 of 7).
+
+    :param datasets: Minari dataset ids
+    :param methods: keys of :data:`METHODS`
+    :param seeds: seeds, one job each
+    :param results_dir: the results folder (ensembles under ``ensembles/``, jobs under ``jobs/``)
+    :param protocol: a key of :data:`PROTOCOLS`
+    :param params: constructor overrides (``-params``)
+    :param sweep: grid points (:func:`parse_sweep`)
+    :param steps: gradient steps per job (``None``: the protocol's)
+    :param eval_freq: gradient steps between evaluations (``None``: the protocol's)
+    :param eval_episodes: episodes per evaluation (``None``: the protocol's)
+    :param device: torch device of the jobs and the ensemble fits
+    :param ensemble_seed: seed of every ensemble fit
+    :param checkpoint_freq: checkpoint at the first evaluation this many steps after the last checkpoint (``None``:
+        at every evaluation)
+    :return: the jobs and the ensembles to pre-train (each once)
+    """
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"Unknown protocol {protocol!r}: use one of {sorted(PROTOCOLS)}")
+    for method in methods:
+        if method not in METHODS:
+            raise ValueError(f"Unknown method {method!r}: use one of {sorted(METHODS)}")
+    if not datasets or not methods or not seeds:
+        raise ValueError(f"Need at least one dataset, method and seed, got {datasets}, {methods}, {seeds}")
+    params = dict(params or {})
+    _check_keys(list(params), "-params")
+    points = sweep or [{}]
+    preset = PROTOCOLS[protocol]
+    steps = preset["steps"] if steps is None else steps
+    eval_freq = preset["eval_freq"] if eval_freq is None else eval_freq
+    eval_episodes = preset["eval_episodes"] if eval_episodes is None else eval_episodes
+    if checkpoint_freq is not None and (not isinstance(checkpoint_freq, int) or checkpoint_freq < 1):
+        raise ValueError(f"--checkpoint-freq must be a positive integer, got {checkpoint_freq!r}")
+    for name, value in (("steps", steps), ("eval_freq", eval_freq), ("eval_episodes", eval_episodes)):
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be a positive integer, got {value!r}")
+    method_keys = {key for method in methods for key in METHODS[method]}
+    for origin, overrides in [("-params", params), *(("--sweep", point) for point in points)]:
+        clash = sorted(method_keys & set(overrides))
+        if clash:
+            raise ValueError(f"{origin} sets {clash}, which --methods {' '.join(methods)} sets: drop it or add a method")
+
+    jobs: list[JobSpec] = []
+    ensembles: dict[str, EnsembleSpec] = {}
+    for dataset, point in itertools.product(datasets, points):
+        kwargs = {**preset["kwargs"], **params, **point}
+        if kwargs.get("n_models", 5) > kwargs.get("n_init_models", 7) and "n_init_models" not in {**params, **point}:
+            kwargs["n_init_models"] = kwargs["n_models"] + 2
+        ensemble_kwargs = {key: kwargs[key] for key in ENSEMBLE_KEYS if key in kwargs}
+        key = hashlib.sha1(canonical([dataset, ensemble_kwargs, ensemble_seed]).encode()).hexdigest()[:8]
+        n_models, n_init = kwargs.get("n_models", 5), kwargs.get("n_init_models", 7)
+        path = os.path.join(results_dir, "ensembles", f"{slug(dataset)}-{n_models}of{n_init}-{key}.pt")
+        ensembles.setdefault(path, EnsembleSpec(dataset, ensemble_kwargs, path, ensemble_seed, device))
+        for method, seed in itertools.product(methods, seeds):
+            job_kwargs = {**kwargs, **METHODS[method]}
+            # steps and device stay out of the name: a longer --steps resumes a finished job, and devices differ
+            digest = hashlib.sha1(
+                canonical([dataset, method, seed, job_kwargs, eval_freq, eval_episodes, os.path.basename(path)]).encode()
+            )
+            label = "-".join(filter(None, [slug(dataset), method, f"s{seed}", slug(point_label(point).replace(" ", ","))]))
+            jobs.append(
+                JobSpec(
+                    job_id=f"{label}-{digest.hexdigest()[:6]}",
+                    dataset=dataset,
+                    method=method,
+                    seed=seed,
+                    kwargs=job_kwargs,
+                    steps=steps,
+                    eval_freq=eval_freq,
+                    eval_episodes=eval_episodes,
+                    results_dir=results_dir,
+                    point=dict(point),
+                    ensemble=path,
+                    device=device,
+                    protocol=protocol,
+                    checkpoint_freq=checkpoint_freq,
+                )
+            )
+    return jobs, list(ensembles.values())

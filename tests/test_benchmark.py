@@ -1,0 +1,231 @@
+"""The benchmark suite: ``python -m sb3_modap.benchmark`` on a local Ray, resume, failure isolation and the outputs."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import minari
+import pytest
+from test_modap import make_pendulum_dataset
+
+from sb3_modap import MoDAP
+from sb3_modap.benchmark import build_suite, parse_sweep, run_suite, write_reports
+from sb3_modap.benchmark.__main__ import main
+from sb3_modap.benchmark.job import saves_model_buffer
+from sb3_modap.common.dynamics import DynamicsEnsemble
+
+# the tiny protocol, shorter: 50 gradient steps, evaluated at 0, 25 and 50
+SHORT = ["--protocol", "tiny", "--steps", "50", "--eval-freq", "25", "--eval-episodes", "1"]
+
+
+@pytest.fixture(scope="module")
+def dataset() -> minari.MinariDataset:
+    return make_pendulum_dataset()
+
+
+def job_results(results_dir: Path) -> list[dict]:
+    return [json.loads(path.read_text()) for path in sorted((results_dir / "jobs").glob("*.json"))]
+
+
+# about 55 s on 2 cores, of which ~6 s start Ray and ~10 s import torch and SB3 in its workers
+@pytest.mark.slow
+def test_ray_suite_then_rerun_skips(dataset, tmp_path):
+    pytest.importorskip("ray", reason="Ray is the benchmark extra: pip install -e '.[benchmark]'")
+    results = tmp_path / "results"
+    command = [sys.executable, "-m", "sb3_modap.benchmark", "--datasets", dataset.spec.dataset_id, "--methods", "mi", "maple"]
+    command += ["--seeds", "0", "--results", str(results), "--num-cpus", "2", "--progress-interval", "5", *SHORT]
+    command += ["-params", "diversity_coef:2.0"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    start = time.time()
+    first = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    first_s = time.time() - start
+    assert first.returncode == 0, first.stdout[-4000:] + first.stderr[-4000:]
+    assert "2/2 done, 0 running, 0 queued, 0 failed" in first.stdout
+    jobs = job_results(results)
+    assert [(job["method"], job["status"]) for job in jobs] == [("maple", "done"), ("mi", "done")]
+    maple, mi = jobs
+    assert (maple["regularizer"], maple["uncertainty_penalty"]) == (None, 0.25)
+    assert (mi["regularizer"], mi["uncertainty_penalty"], mi["diversity_coef"]) == ("MutualInformationRegularizer", 0.0, 2.0)
+    for job in jobs:
+        assert [point["step"] for point in job["curve"]] == [0, 25, 50]
+        assert job["steps"] == 50 and job["final_score"] == job["curve"][-1]["normalized_score"]
+        assert job["provenance"]["sb3_modap"] and job["updates_per_s"] > 0
+    # one shared ensemble for both methods
+    assert len(list((results / "ensembles").glob("*.pt"))) == 1
+    assert {job["settings"]["ensemble"] for job in jobs} == {str(next((results / "ensembles").glob("*.pt")))}
+    assert (results / "curves.png").stat().st_size > 0
+    assert "MoDAP (mi)" in (results / "table.md").read_text()
+
+    mtimes = [path.stat().st_mtime for path in sorted((results / "jobs").glob("*.json"))]
+    start = time.time()
+    second = subprocess.run(command, env=env, capture_output=True, text=True, timeout=120)
+    second_s = time.time() - start
+    assert second.returncode == 0, second.stderr[-4000:]
+    assert "2 jobs: 2 finished (skipped), 0 to resume from a checkpoint, 0 to start" in second.stdout
+    assert [path.stat().st_mtime for path in sorted((results / "jobs").glob("*.json"))] == mtimes
+    # nothing to run: Ray is not even started
+    assert "Started a local Ray instance" not in second.stdout + second.stderr
+    print(f"Ray suite: {first_s:.1f} s, rerun {second_s:.1f} s")
+
+
+def test_resume_from_checkpoint(dataset, tmp_path, monkeypatch):
+    jobs, ensembles = build_suite(
+        [dataset.spec.dataset_id], ["mi"], [0], str(tmp_path), protocol="tiny", steps=100, eval_freq=25, eval_episodes=1,
+        checkpoint_freq=50,
+    )  # fmt: skip
+    train, calls = MoDAP.train, []
+
+    def failing_train(self, gradient_steps, batch_size=256):
+        calls.append(self.num_timesteps)
+        if len(calls) > 80 and not os.environ.get("RESUMED"):
+            raise RuntimeError("node lost")
+        return train(self, gradient_steps, batch_size)
+
+    monkeypatch.setattr(MoDAP, "train", failing_train)
+    [failed] = run_suite(jobs, ensembles, use_ray=False, log=lambda line: None)
+    assert failed["status"] == "failed" and failed["error"] == "RuntimeError: node lost"
+    assert "failing_train" in failed["traceback"]
+    assert json.loads(Path(jobs[0].result_path).read_text())["status"] == "failed"
+
+    monkeypatch.setenv("RESUMED", "1")
+    calls.clear()
+    [result] = run_suite(jobs, ensembles, use_ray=False, log=lambda line: None)
+    assert result["status"] == "done", result.get("traceback")
+    # resumed from the last checkpoint (step 50: the evaluation at 75 was not one): the last 50 steps trained again
+    assert result["resumed_from"] == 50 and calls[0] == 50 and len(calls) == 50
+    assert result["attempts"] == 2 and result["trained_steps"] == 100
+    assert [point["step"] for point in result["curve"]] == [0, 25, 50, 75, 100]
+    assert result["model_buffer"] == ("restored" if saves_model_buffer(MoDAP) else "regenerated")
+    # a finished job keeps its model, not its rollouts
+    assert sorted(os.listdir(jobs[0].checkpoint_dir)) == ["evaluations.npz", "model.zip", "state.json"]
+
+
+def test_failure_isolation_and_shared_ensemble(dataset, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("SB3_MODAP_OFFLINE", "1")
+    fit, fits = DynamicsEnsemble.fit, []
+
+    def counting_fit(self, *args, **kwargs):
+        fits.append(self.n_init_models)
+        return fit(self, *args, **kwargs)
+
+    monkeypatch.setattr(DynamicsEnsemble, "fit", counting_fit)
+    results = tmp_path / "results"
+    argv = ["--datasets", dataset.spec.dataset_id, "test/missing/none-v0", "--methods", "mi", "none", "--seeds", "0"]
+    status = main([*argv, "--results", str(results), "--no-ray", *SHORT])
+    assert status == 1
+    jobs = {(job["dataset"], job["method"]): job for job in job_results(results)}
+    assert len(jobs) == 4
+    for method in ("mi", "none"):
+        assert jobs[(dataset.spec.dataset_id, method)]["status"] == "done"
+        missing = jobs[("test/missing/none-v0", method)]
+        assert missing["status"] == "failed"
+        assert missing["error"].startswith("pre-training its ensemble failed") and "test/missing/none-v0" in missing["error"]
+    # the good dataset's ensemble was fitted once for both methods
+    assert fits == [3]
+    table = (results / "table.md").read_text()
+    assert "2 failed job(s)" in table and "test/missing/none-v0" in table
+    assert f"| `{dataset.spec.dataset_id}` | MoDAP (mi) |" in table
+    assert "0 failed" not in capsys.readouterr().out.splitlines()[-1]
+
+    # a rerun reuses the saved ensemble and the finished jobs, and retries the failed ones
+    ensemble = next((results / "ensembles").glob("*.pt"))
+    mtime = ensemble.stat().st_mtime
+    assert main([*argv, "--results", str(results), "--no-ray", *SHORT]) == 1
+    assert fits == [3] and ensemble.stat().st_mtime == mtime
+    assert "2 finished (skipped), 0 to resume from a checkpoint, 2 to start" in capsys.readouterr().out
+
+
+def test_build_suite_grid_and_ensembles(tmp_path):
+    sweep = parse_sweep(["n_models=5,10,20", "rollout_length=1,5"])
+    assert sweep == [
+        {"n_models": 5, "rollout_length": 1}, {"n_models": 5, "rollout_length": 5},
+        {"n_models": 10, "rollout_length": 1}, {"n_models": 10, "rollout_length": 5},
+        {"n_models": 20, "rollout_length": 1}, {"n_models": 20, "rollout_length": 5},
+    ]  # fmt: skip
+    jobs, ensembles = build_suite(
+        ["a/b/c-v0", "d/e/f-v0"], ["mi", "maple"], [0, 1], str(tmp_path), protocol="cpu", sweep=sweep
+    )
+    assert len(jobs) == 2 * 6 * 2 * 2 and len({job.job_id for job in jobs}) == len(jobs)
+    # one ensemble per dataset and n_models, whatever the rollout length, method and seed
+    assert len(ensembles) == 2 * 3
+    assert sorted({(e.dataset, e.kwargs["n_models"], e.kwargs["n_init_models"]) for e in ensembles})[:3] == [
+        ("a/b/c-v0", 5, 7), ("a/b/c-v0", 10, 12), ("a/b/c-v0", 20, 22),
+    ]  # fmt: skip
+    maple = next(job for job in jobs if job.method == "maple")
+    assert maple.kwargs["diversity_regularizer"] is None and maple.kwargs["uncertainty_penalty"] == 0.25
+    assert maple.kwargs["policy_kwargs"] == {"net_arch": [128, 128], "gru_hidden_size": 64}
+    # the same suite gives the same names (a rerun finds its jobs); other settings give others
+    again, _ = build_suite(["a/b/c-v0", "d/e/f-v0"], ["mi", "maple"], [0, 1], str(tmp_path), protocol="cpu", sweep=sweep)
+    assert [job.job_id for job in again] == [job.job_id for job in jobs]
+    other, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), params={"diversity_coef": 3.0})
+    assert other[0].job_id not in {job.job_id for job in jobs} and other[0].kwargs["diversity_coef"] == 3.0
+    longer, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), steps=99)
+    assert longer[0].job_id == build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path))[0][0].job_id
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(params={"uncertainty_penalty": 1.0}), "which --methods mi maple sets"),
+        (dict(params={"seed": 3}), "which the benchmark sets itself"),
+        (dict(params={"n_model": 3}), "not an argument of MoDAP"),
+        (dict(sweep=[{"diversity_regularizer": "mi"}]), "which --methods mi maple sets"),
+        (dict(protocol="gpu"), "Unknown protocol 'gpu'"),
+        (dict(steps=0), "--steps must be a positive integer"),
+    ],
+)
+def test_build_suite_errors(tmp_path, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        build_suite(["a/b/c-v0"], ["mi", "maple"], [0], str(tmp_path), **kwargs)
+
+
+def test_parse_sweep_errors():
+    with pytest.raises(ValueError, match="key=v1,v2"):
+        parse_sweep(["n_models"])
+    with pytest.raises(ValueError, match="not an argument of MoDAP"):
+        parse_sweep(["n_modles=5,10"])
+    with pytest.raises(ValueError, match="twice"):
+        parse_sweep(["n_models=5", "n_models=10"])
+
+
+def fake_result(method: str, seed: int, scores: list[float], point: dict | None = None) -> dict:
+    curve = [{"step": 10 * i, "mean_return": s * 10, "normalized_score": s} for i, s in enumerate(scores)]
+    return {
+        "job_id": f"d-{method}-{seed}-{point}", "status": "done", "dataset": "d/x/medium-v0", "method": method, "seed": seed,
+        "point": point or {}, "steps": curve[-1]["step"], "curve": curve, "final_score": scores[-1],
+        "final_return": scores[-1] * 10, "updates_per_s": 20.0, "wall_s": 5.0,
+    }  # fmt: skip
+
+
+def test_reports(tmp_path):
+    results = [
+        fake_result("mi", 0, [0.0, 10.0, 40.0]),
+        fake_result("mi", 1, [0.0, 20.0, 60.0]),
+        fake_result("maple", 0, [0.0, 5.0, 30.0]),
+        {"job_id": "d-maple-1", "status": "failed", "error": "RuntimeError: node lost\nmore", "dataset": "d/x/medium-v0"},
+    ]
+    paths = write_reports(results, str(tmp_path))
+    assert [os.path.basename(path) for path in paths] == ["table.md", "curves.png"]
+    table = (tmp_path / "table.md").read_text()
+    assert "| `d/x/medium-v0` | MoDAP (mi) | 50.0 ± 10.0 | 2 | 20 | 20.0 | 5 |" in table
+    assert "| `d/x/medium-v0` | MAPLE-mode (maple) | 30.0 ± 0.0 | 1 | 20 |" in table
+    assert "1 failed job(s)" in table and "- `d-maple-1`: RuntimeError: node lost\n" in table
+    assert (tmp_path / "curves.png").read_bytes()[:4] == b"\x89PNG"
+    assert not (tmp_path / "sweep.png").exists()
+
+
+def test_sweep_report(tmp_path):
+    results = [
+        fake_result("mi", seed, [0.0, n + k + seed], {"n_models": n, "rollout_length": k})
+        for n in (5, 10) for k in (1, 5, 10) for seed in (0, 1)
+    ]  # fmt: skip
+    paths = write_reports(results, str(tmp_path))
+    assert [os.path.basename(path) for path in paths] == ["table.md", "curves.png", "sweep.png"]
+    table = (tmp_path / "table.md").read_text()
+    assert "| `d/x/medium-v0` | n_models=10 rollout_length=5 | MoDAP (mi) | 15.5 ± 0.5 | 2 |" in table
+    assert (tmp_path / "sweep.png").read_bytes()[:4] == b"\x89PNG"
