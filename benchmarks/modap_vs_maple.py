@@ -1,5 +1,9 @@
 """MoDAP ("mi") against MAPLE-mode (frozen models, ``diversity_regularizer=None``) from one pre-trained ensemble.
 
+Superseded by the benchmark suite, ``python -m sb3_modap.benchmark`` (``docs/benchmark.md``: several datasets,
+seeds and a sweep, on Ray, resumable, with curves; ``--protocol cpu`` is this script's setting); kept for the
+numbers recorded with it.
+
 As in the paper, both methods start every seed from the same dynamics models. Prints a markdown table of
 D4RL-normalised scores, wall time and updates/s, and writes it to ``benchmarks/results/modap_vs_maple.{md,json}``.
 

@@ -11,6 +11,12 @@ Examples::
     python -m sb3_modap.collect --recipe d4rl --env Hopper-v5 --dataset-id local/hopper --train-steps 1000000
     # the dataset shipped with sb3-modap (sb3-modap/pendulum/medium-v0)
     python -m sb3_modap.collect --recipe embedded --export-dir sb3_modap/data
+    # import data that is not on Minari (docs/datasets.md: which env pairs with which source)
+    python -m sb3_modap.collect --from-d4rl hopper-medium-v2.hdf5 --env Hopper-v5 --dataset-id d4rl/hopper/medium-v2
+    python -m sb3_modap.collect --from-neorl Hopper-v3-low-100-train.npz --env Hopper-v5 \\
+        --env-kwargs '{"exclude_current_positions_from_observation": false}' --dataset-id neorl/hopper/low-100-v0
+    python -m sb3_modap.collect --from-npz transitions.npz --env Pendulum-v1 --dataset-id my/pendulum/data-v0
+    python -m sb3_modap.collect --from-replay-buffer sac_replay_buffer.pkl --env Hopper-v5 --dataset-id my/hopper/sac-v0
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import sys
 from pathlib import Path
 
 from sb3_modap.common.collection import collect_dataset, d4rl_recipe
+from sb3_modap.common.collection.importers import import_d4rl, import_neorl, import_npz, import_replay_buffer
 from sb3_modap.common.d4rl import MEDIUM_FRACTION, RECIPE_DATASETS
 from sb3_modap.common.embedded import EMBEDDED_DATASETS, EMBEDDED_RECIPES
 
@@ -81,7 +88,62 @@ def make_parser() -> argparse.ArgumentParser:
         "--sac-kwargs", type=json.loads, help="SAC keyword arguments as JSON, e.g. '{\"learning_rate\": 1e-3}'"
     )
     recipe.add_argument("--export-dir", help="--recipe embedded: also copy the dataset to EXPORT_DIR/<dataset id>")
+
+    imports = parser.add_argument_group("imports (with --env and --dataset-id; docs/datasets.md)")
+    sources = imports.add_mutually_exclusive_group()
+    for flag, what in IMPORT_SOURCES.items():
+        sources.add_argument(flag, metavar="FILE", help=what)
+    imports.add_argument("--env-kwargs", type=json.loads, help="gymnasium.make keyword arguments of --env, as JSON")
+    imports.add_argument("--obs-columns", help="keep only these observation columns, START:STOP (e.g. 0:27)")
+    imports.add_argument(
+        "--raw-actions", action="store_true", help="--from-replay-buffer: the buffer holds env actions, not [-1, 1] ones"
+    )
     return parser
+
+
+# The import flags and what each reads.
+IMPORT_SOURCES = {
+    "--from-d4rl": "a D4RL-layout hdf5 file (observations, actions, rewards, terminals, timeouts, next_observations)",
+    "--from-neorl": "a NeoRL data file (.npz: obs, next_obs, action, reward, done, index)",
+    "--from-npz": "flat transitions saved with numpy.savez (D4RL's key names, or obs/action/reward/done...)",
+    "--from-replay-buffer": "an SB3 replay buffer saved with model.save_replay_buffer (.pkl)",
+}
+
+
+def _run_import(args: argparse.Namespace, parser: argparse.ArgumentParser) -> bool:
+    """Run the import the flags ask for; ``False`` when they ask for none."""
+    chosen = [(flag, getattr(args, flag[2:].replace("-", "_"))) for flag in IMPORT_SOURCES]
+    chosen = [(flag, path) for flag, path in chosen if path is not None]
+    if not chosen:
+        return False
+    flag, path = chosen[0]
+    if not args.env or not args.dataset_id:
+        parser.error(f"{flag} needs --env and --dataset-id")
+    if args.recipe or args.policy != "random" or args.steps or args.episodes:
+        parser.error(f"{flag} imports a file: drop --recipe, --policy, --steps and --episodes")
+    columns = None
+    if args.obs_columns:
+        start, _, stop = args.obs_columns.partition(":")
+        columns = slice(int(start) if start else None, int(stop) if stop else None)
+    kwargs = dict(
+        env_kwargs=args.env_kwargs,
+        observation_columns=columns,
+        ref_min_score=args.ref_min_score,
+        ref_max_score=args.ref_max_score,
+        description=args.description,
+        overwrite=args.overwrite,
+    )
+    if flag == "--from-replay-buffer":
+        kwargs["scaled_actions"] = not args.raw_actions
+    importer = {
+        "--from-d4rl": import_d4rl,
+        "--from-neorl": import_neorl,
+        "--from-npz": import_npz,
+        "--from-replay-buffer": import_replay_buffer,
+    }[flag]
+    dataset = importer(path, args.env, args.dataset_id, **kwargs)
+    print(f"wrote the Minari dataset {args.dataset_id}: {dataset.total_episodes} episodes, {dataset.total_steps} steps")
+    return True
 
 
 def _fixed_flags(args: argparse.Namespace) -> dict[str, bool]:
@@ -96,11 +158,15 @@ def _fixed_flags(args: argparse.Namespace) -> dict[str, bool]:
 
 def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
     progress_bar = not args.no_progress_bar
+    if _run_import(args, parser):
+        return
     if args.recipe is None:
         if not args.env or not args.dataset_id:
             parser.error("--env and --dataset-id are required")
         if args.steps is None and args.episodes is None:
             parser.error("give --steps (or --episodes)")
+        if args.algo is not None and args.policy == "random":
+            parser.error("--algo names the algorithm of a saved model: it has no effect with --policy random")
         collect_dataset(
             args.env,
             args.policy,

@@ -10,16 +10,21 @@ from __future__ import annotations
 import argparse
 import os
 import runpy
-import site
+import shutil
 import sys
 from collections.abc import Callable, Sequence
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import optuna
+from gymnasium import spaces
 from rl_zoo3.exp_manager import ExperimentManager
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import EvalCallback
 
+from sb3_modap.common.callbacks import attach_normalized_scores
 from sb3_modap.modap import MoDAP
 
 __all__ = [
@@ -79,18 +84,68 @@ def convert_modap_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     return hyperparams
 
 
-class ModapExperimentManager(ExperimentManager):
-    """rl_zoo3's experiment manager, refusing ``normalize`` for MoDAP: its datasets hold raw observations."""
+def _check_continuous_actions(env_id: str) -> None:
+    """Refuse, before reading any configuration, an env whose actions MoDAP cannot learn."""
+    try:
+        env = gym.make(env_id)
+    except Exception:  # an env that cannot be made here: rl_zoo3 reports it
+        return
+    space = env.action_space
+    env.close()
+    if not isinstance(space, spaces.Box):
+        raise ValueError(
+            f"MoDAP needs continuous (Box) actions, and {env_id} has {space}: use a continuous-control env "
+            "(Pendulum-v1, Hopper-v5, ...) and a dataset collected on it."
+        )
 
-    def _preprocess_normalization(self, hyperparams: dict[str, Any]) -> dict[str, Any]:
-        hyperparams = super()._preprocess_normalization(hyperparams)
-        if self.algo == ALGO and self.normalize:
-            raise ValueError(
-                "normalize must be False for MoDAP: it trains on the dataset's raw observations and rewards, so a "
-                "VecNormalize env would feed the policy observations it never saw (the dynamics ensemble normalises "
-                "its own inputs)."
-            )
-        return hyperparams
+
+def _model_path_or_exit(command: str, get_model_path: Callable[..., Any]) -> Callable[..., Any]:
+    """rl_zoo3's ``get_model_path``, ending the program with where it looked and a hint to train first."""
+    if getattr(get_model_path, "_sb3_modap", False):
+        return get_model_path
+
+    def wrapped(exp_id: int, folder: str, algo: str, env_name: Any, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return get_model_path(exp_id, folder, algo, env_name, *args, **kwargs)
+        except (AssertionError, ValueError) as exc:
+            if algo != ALGO or "rl-trained-agents" in folder:  # rl_zoo3 downloads those from the hub
+                raise
+            raise SystemExit(
+                f"python -m sb3_modap.{command}: error: {exc}.\nNo trained MoDAP model for {env_name} under "
+                f"{os.path.join(folder, algo)}: train one first (python -m sb3_modap.train --env {env_name} saves under "
+                "logs/), or point -f/--folder (and --exp-id) at the folder of the run that holds it."
+            ) from None
+
+    wrapped._sb3_modap = True  # type: ignore[attr-defined]
+    return wrapped
+
+
+class ModapExperimentManager(ExperimentManager):
+    """
+    rl_zoo3's experiment manager, storing the normalised score of every MoDAP evaluation in ``evaluations.npz``
+    (``normalized_results``, see :class:`~sb3_modap.common.callbacks.NormalizedScoreCallback`).
+
+    ``normalize: True`` needs no check here: ``MoDAP`` itself refuses an env that normalises observations.
+    """
+
+    def setup_experiment(self) -> tuple[BaseAlgorithm, dict[str, Any]] | None:
+        if self.algo == ALGO:
+            _check_continuous_actions(self.env_name.gym_id)
+        # a failed start leaves no run folder behind (it would be empty, or hold a monitor file and no model)
+        existed = os.path.isdir(self.save_path)
+        try:
+            return super().setup_experiment()
+        except BaseException:
+            if not existed:
+                shutil.rmtree(self.save_path, ignore_errors=True)
+            raise
+
+    def create_callbacks(self) -> None:
+        super().create_callbacks()
+        if self.algo == ALGO:
+            for callback in self.callbacks:
+                if isinstance(callback, EvalCallback):
+                    attach_normalized_scores(callback)
 
 
 def register() -> None:
@@ -104,31 +159,18 @@ def register() -> None:
     HYPERPARAMS_CONVERTER[ALGO] = convert_modap_params
 
 
-def _conf_dirs() -> list[Path]:
-    """Where sb3-modap's zoo configurations may be, in order: inside the package, in ``<prefix>/share/sb3-modap``
-    (a regular install with ``data_files``), at the top of the repository checkout (editable install)."""
-    dirs = [Path(str(resources.files("sb3_modap"))) / "zoo_configs"]
-    prefixes = dict.fromkeys(prefix for prefix in (sys.prefix, site.USER_BASE) if prefix)
-    dirs += [Path(prefix) / "share" / "sb3-modap" / "zoo_configs" for prefix in prefixes]
-    dirs.append(Path(__file__).resolve().parents[1] / "zoo_configs")
-    return dirs
-
-
 def conf_file(name: str = "modap.yml") -> Path:
     """
-    The path of one of sb3-modap's zoo configurations, in a regular install as in a repository checkout.
+    The path of one of sb3-modap's zoo configurations, package data of ``sb3_modap.zoo_configs`` (found with
+    ``importlib.resources``, whatever the install: regular, ``--user``, ``--target`` or editable).
 
     :param name: ``"modap.yml"`` (the default of ``python -m sb3_modap.train``) or ``"modap_low_data.yml"``
     :return: the path of the file
     """
-    candidates = [directory / name for directory in _conf_dirs()]
-    for candidate in candidates:
-        if candidate.is_file():
-            return candidate
-    raise FileNotFoundError(
-        f"sb3-modap's zoo configuration {name} was not found (looked in {', '.join(map(str, candidates))}); "
-        "pass one with --conf-file"
-    )
+    path = Path(str(resources.files("sb3_modap") / "zoo_configs" / name))
+    if not path.is_file():
+        raise FileNotFoundError(f"sb3-modap's zoo configuration {name} was not found at {path}; pass one with --conf-file")
+    return path
 
 
 def default_conf_file() -> Path:
@@ -174,7 +216,7 @@ def with_defaults(argv: Sequence[str], command: str) -> list[str]:
     ``--conf-file modap_low_data.yml`` (a bare name that is not a file here) names the packaged configuration.
 
     :param argv: the arguments, without the program name
-    :param command: ``"train"``, ``"enjoy"`` or ``"record_video"``
+    :param command: ``"train"``, ``"enjoy"``, ``"record_video"``, ``"load_from_hub"`` or ``"push_to_hub"``
     :return: the arguments to parse
     """
     argv = list(argv)
@@ -203,7 +245,7 @@ def main(command: str, entry_point: Callable[[], Any] | None = None) -> None:
     """
     Run one of rl_zoo3's command lines with MoDAP registered.
 
-    :param command: ``"train"``, ``"enjoy"`` or ``"record_video"``
+    :param command: ``"train"``, ``"enjoy"``, ``"record_video"``, ``"load_from_hub"`` or ``"push_to_hub"``
     :param entry_point: the function to call (``rl_zoo3.train.train``...); ``None`` runs the ``rl_zoo3.<command>``
         module as a script (``record_video`` has no function)
     """
@@ -212,6 +254,14 @@ def main(command: str, entry_point: Callable[[], Any] | None = None) -> None:
         import rl_zoo3.train
 
         rl_zoo3.train.ExperimentManager = ModapExperimentManager  # type: ignore[misc]
+    else:
+        import rl_zoo3.utils
+
+        # rl_zoo3.enjoy (imported already) and rl_zoo3.record_video (run below) both take it from rl_zoo3.utils
+        wrapped = _model_path_or_exit(command, rl_zoo3.utils.get_model_path)
+        for name in ("rl_zoo3.utils", "rl_zoo3.enjoy"):
+            if name in sys.modules:
+                sys.modules[name].get_model_path = wrapped  # type: ignore[attr-defined]
     if any(arg in ("-h", "--help") for arg in sys.argv[1:]):
         argv = sys.argv[1:]
     else:

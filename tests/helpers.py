@@ -45,6 +45,7 @@ def set_ranges(ensemble: DynamicsEnsemble, obs_range: float = 1e6, reward_range:
     ensemble.obs_high.fill_(obs_range)
     ensemble.reward_low.fill_(reward_range[0])
     ensemble.reward_high.fill_(reward_range[1])
+    ensemble.data_reward_mean.fill_(0.5 * (reward_range[0] + reward_range[1]))
 
 
 def constant_ensemble(deltas: np.ndarray, rewards: np.ndarray, elites: list[int]) -> DynamicsEnsemble:

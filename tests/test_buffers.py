@@ -185,3 +185,13 @@ def test_segment_buffer_sample() -> None:
     assert set(batch.rewards[:, 0].tolist()) == {1.0, 2.0, 3.0}  # only stored segments, never the empty slots
     again = buffer.sample(50, generator=th.Generator().manual_seed(0))
     assert all(th.equal(a, b) for a, b in zip(batch, again, strict=True))
+
+
+def test_returns_to_go_are_discounted_within_episodes() -> None:
+    data = episodes_data()
+    returns = OfflineSegmentBuffer(data, 2, action_space(), HIDDEN, "cpu").returns_to_go(0.9).numpy()
+    for start, length in zip(data.episode_starts, data.episode_lengths):
+        for t in range(length):
+            rewards = data.rewards[start + t : start + length]
+            expected = float(np.sum(rewards * 0.9 ** np.arange(len(rewards))))
+            assert returns[start + t] == pytest.approx(expected, rel=1e-5)

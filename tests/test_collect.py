@@ -18,6 +18,7 @@ from sb3_modap.common.collection import (
     d4rl_recipe,
     evaluate_returns,
     load_sb3_model,
+    recipe,
     reference_scores,
 )
 from sb3_modap.common.collection.recipe import _choose_medium
@@ -180,7 +181,20 @@ def test_policy_space_mismatch(sac_path):
         collect_dataset("InvertedPendulum-v5", sac_path, 10, "test/errors/mismatch-v0")
 
 
-def test_d4rl_recipe(tmp_path):
+@pytest.fixture
+def expert_above_random(monkeypatch):
+    """A few hundred SAC steps do not beat random actions on Pendulum, and the recipe refuses inverted reference
+    scores: the measured random return is lowered so that these tests check the datasets the recipe writes."""
+    measure = recipe.evaluate_returns
+
+    def evaluate(env, policy, *args, **kwargs):
+        returns = measure(env, policy, *args, **kwargs)
+        return returns - 10_000.0 if policy is None else returns
+
+    monkeypatch.setattr(recipe, "evaluate_returns", evaluate)
+
+
+def test_d4rl_recipe(tmp_path, expert_above_random):
     datasets = d4rl_recipe(
         "Pendulum-v1",
         "test/recipe",
@@ -238,7 +252,7 @@ def test_d4rl_recipe(tmp_path):
         d4rl_recipe("Pendulum-v1", "test/recipe", train_steps=10, n_steps=10, save_dir=tmp_path, verbose=0)
 
 
-def test_d4rl_recipe_cli(tmp_path, capsys):
+def test_d4rl_recipe_cli(tmp_path, capsys, expert_above_random):
     sac_kwargs = json.dumps(dict(policy_kwargs=dict(net_arch=[8]), learning_starts=50, batch_size=32))
     args = ["--recipe", "d4rl", "--env", "Pendulum-v1", "--dataset-id", "test/cli-recipe", "--train-steps", "300"]
     args += ["--steps", "200", "--checkpoint-freq", "150", "--n-eval-episodes", "1", "--n-trajectories", "--datasets"]

@@ -17,9 +17,10 @@ from sb3_modap.common.termination import never_terminate
 K = 3
 
 
-def gaussian_ensemble(deltas: np.ndarray, logstd: float) -> tuple[DynamicsEnsemble, float]:
+def gaussian_ensemble(deltas: np.ndarray, logstd: float, holdout_rmse: float = 1.0) -> tuple[DynamicsEnsemble, float]:
     """Elites predicting a constant normalised mean each and one shared std; returns it with that std."""
     ensemble = constant_ensemble(deltas, np.zeros(len(deltas)), elites=list(range(len(deltas))))
+    ensemble.holdout_mse_by_dim.fill_(holdout_rmse**2)
     with th.no_grad():
         ensemble.output_layer.bias[:, 0, OBS_DIM + 1 :] = logstd
         ensemble.min_logstd.fill_(-10.0)
@@ -30,15 +31,21 @@ def gaussian_ensemble(deltas: np.ndarray, logstd: float) -> tuple[DynamicsEnsemb
     return ensemble, sigma
 
 
-def mi_loss(ensemble: DynamicsEnsemble, n_starts: int, seed: int = 0) -> tuple[th.Tensor, dict[str, float]]:
+def mi_loss(
+    ensemble: DynamicsEnsemble, n_starts: int, seed: int = 0, scoring: str = "literal", **kwargs
+) -> tuple[th.Tensor, dict[str, float]]:
+    """The loss over all K steps (the formulas below), unless ``kwargs`` say otherwise."""
+    start, policy = make_start(th.zeros(n_starts, OBS_DIM), seed=seed), make_policy()
     th.manual_seed(seed)
-    start = make_start(th.zeros(n_starts, OBS_DIM), seed=seed)
-    return MutualInformationRegularizer(rollout_length=K).loss(ensemble, make_policy(), start, never_terminate)
+    kwargs = {"first_scored_step": 0, **kwargs}
+    regularizer = MutualInformationRegularizer(rollout_length=K, scoring=scoring, **kwargs)
+    return regularizer.loss(ensemble, policy, start, never_terminate)
 
 
-def test_identical_models_give_zero_loss() -> None:
+@pytest.mark.parametrize("scoring", MutualInformationRegularizer.SCORINGS)
+def test_identical_models_give_zero_loss(scoring: str) -> None:
     ensemble, _ = gaussian_ensemble(np.tile([0.3, -0.2, 0.1], (3, 1)), logstd=-1.0)
-    loss, stats = mi_loss(ensemble, 64)
+    loss, stats = mi_loss(ensemble, 64, scoring=scoring)
     # the posterior is uniform: -log(1/n) - log n = 0
     assert abs(loss.item()) < 1e-5
     assert stats["diversity_loss"] == pytest.approx(loss.item())
@@ -59,12 +66,52 @@ def test_two_models_match_the_closed_form() -> None:
     assert stats["posterior_accuracy"] == pytest.approx((ratio < 0).mean(), abs=0.01)
 
 
-def test_sharp_distinct_models_saturate_at_minus_log_n() -> None:
+@pytest.mark.parametrize("first_scored_step", [1, 2, 5])
+def test_first_scored_step_drops_the_first_steps(first_scored_step: int) -> None:
+    # the steps before first_scored_step are generated, not scored: the closed form with fewer steps (at least one)
+    delta = 0.5
+    ensemble, sigma = gaussian_ensemble(np.array([[0.0, 0.0, 0.0], [delta, 0.0, 0.0]]), logstd=-0.7)
+    loss, _ = mi_loss(ensemble, 20000, first_scored_step=first_scored_step)
+    scored = max(K - first_scored_step, 1)
+    z = np.random.default_rng(0).normal(size=2_000_000)
+    ratio = -scored * delta**2 / (2 * sigma**2) + (delta / sigma) * math.sqrt(scored) * z
+    assert loss.item() == pytest.approx(np.logaddexp(0.0, ratio).mean() - math.log(2), abs=0.01)
+
+
+def test_epistemic_scoring_matches_the_closed_form() -> None:
+    # a shared scale s scores samples y = mu_m + sigma eps: the other model's log-likelihood ratio over k steps is
+    # -k delta^2 / (2 s^2) + (delta sigma / s^2) sqrt(k) Z
+    delta, scale = 0.5, 0.8
+    ensemble, sigma = gaussian_ensemble(np.array([[0.0, 0.0, 0.0], [delta, 0.0, 0.0]]), logstd=-1.5, holdout_rmse=scale)
+    loss, _ = mi_loss(ensemble, 20000, scoring="epistemic")
+    z = np.random.default_rng(0).normal(size=2_000_000)
+    ratio = -K * delta**2 / (2 * scale**2) + (delta * sigma / scale**2) * math.sqrt(K) * z
+    assert loss.item() == pytest.approx(np.logaddexp(0.0, ratio).mean() - math.log(2), abs=0.01)
+
+
+def test_literal_scoring_saturates_where_epistemic_keeps_a_gradient() -> None:
     # the regime measured on MuJoCo data: tiny stds next to the elites' differences identify every rollout
-    ensemble, _ = gaussian_ensemble(np.eye(3), logstd=-6.0)
-    loss, stats = mi_loss(ensemble, 128)
-    assert loss.item() == pytest.approx(-math.log(3), abs=1e-4)
-    assert stats["posterior_accuracy"] == 1.0
+    deltas = 0.2 * np.eye(3)
+    gradients = {}
+    for scoring in MutualInformationRegularizer.SCORINGS:
+        ensemble, _ = gaussian_ensemble(deltas, logstd=-6.0, holdout_rmse=0.3)
+        loss, stats = mi_loss(ensemble, 128, scoring=scoring)
+        loss.backward()
+        gradients[scoring] = ensemble.output_layer.bias.grad.norm().item()
+        if scoring == "literal":
+            assert loss.item() == pytest.approx(-math.log(3), abs=1e-4)
+            assert stats["posterior_accuracy"] == 1.0
+        else:
+            assert loss.item() > -math.log(3) + 0.1  # models 0.2 apart, error scale 0.3: not yet identified
+    assert gradients["literal"] < 1e-6 < 0.01 < gradients["epistemic"]
+
+
+def test_epistemic_scoring_needs_holdout_errors() -> None:
+    ensemble, _ = gaussian_ensemble(np.eye(3), logstd=-1.0)
+    ensemble.holdout_mse_by_dim.fill_(float("nan"))  # an ensemble saved before 0.2.0
+    with pytest.raises(ValueError, match="set_holdout_errors"):
+        mi_loss(ensemble, 8, scoring="epistemic")
+    assert mi_loss(ensemble, 8, scoring="literal")[0].isfinite()
 
 
 def test_gradients_reach_the_elites_not_the_policy() -> None:
@@ -73,6 +120,7 @@ def test_gradients_reach_the_elites_not_the_policy() -> None:
     ensemble.obs_low.fill_(-10.0), ensemble.obs_high.fill_(10.0)
     ensemble.reward_low.fill_(-10.0), ensemble.reward_high.fill_(10.0)
     ensemble.elite_indices.copy_(th.tensor([0, 1, 3]))
+    ensemble.holdout_mse_by_dim.fill_(0.1)
     policy = make_policy()
     loss, _ = MutualInformationRegularizer(rollout_length=K).loss(
         ensemble, policy, make_start(th.randn(32, OBS_DIM)), never_terminate
@@ -87,13 +135,16 @@ def test_steps_after_termination_do_not_count() -> None:
     ensemble, _ = gaussian_ensemble(np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]]), logstd=-0.7)
     start, policy = make_start(th.zeros(4000, OBS_DIM)), make_policy()
     th.manual_seed(0)
-    always = MutualInformationRegularizer(rollout_length=1).loss(ensemble, policy, start, never_terminate)[0]
+    always = MutualInformationRegularizer(rollout_length=1, first_scored_step=0).loss(
+        ensemble, policy, start, never_terminate
+    )[0]
 
     def terminate_at_once(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
         return th.ones(next_obs.shape[:-1], dtype=th.bool)
 
     th.manual_seed(0)
-    first_step_only = MutualInformationRegularizer(rollout_length=4).loss(ensemble, policy, start, terminate_at_once)[0]
+    regularizer = MutualInformationRegularizer(rollout_length=4, first_scored_step=0)
+    first_step_only = regularizer.loss(ensemble, policy, start, terminate_at_once)[0]
     # terminated after its first step, a 4-step rollout scores as a 1-step one
     assert first_step_only.item() == pytest.approx(always.item(), abs=1e-5)
 
@@ -118,6 +169,9 @@ def test_old_margin_name_still_works() -> None:
     old.__dict__ = {"rollout_length": None, "log_prob_clip": 100.0, "obs_margin": 0.25}
     restored = pickle.loads(pickle.dumps(old))
     assert restored.obs_clip_margin == 0.25 and "obs_margin" not in restored.get_settings()
+    assert restored.scoring == "literal"  # what 0.1.0 trained with: never changed silently
+    with pytest.raises(ValueError, match="scoring"):
+        MutualInformationRegularizer(scoring="entropy")
 
 
 def test_custom_regularizer_is_abstract() -> None:

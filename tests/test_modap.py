@@ -170,6 +170,16 @@ def test_logged_values(dataset, tmp_path):
         "dynamics/posterior_accuracy",
         "rollout/reward_mean",
         "rollout/termination_rate",
+        "rollout/data_reward_mean",
+        "rollout/reward_gap",
+        "train/q_real",
+        "train/mc_return_real",
+        "train/q_overestimation",
+        "dynamics/mle_grad_norm",
+        "dynamics/diversity_grad_norm",
+        "dynamics/grad_norm_ratio",
+        "dynamics/disagreement_start",
+        "dynamics/disagreement_last",
         "eval/mean_reward",
         "eval/normalized_score",
     ):
@@ -397,39 +407,40 @@ def test_learns_from_medium_data():
 
 
 @pytest.mark.slow
-def test_diversity_regularizer_makes_models_identifiable():
-    """With the MI regulariser, each model's rollouts identify it far more often, at little cost in data fit."""
-    # observation noise gives the models wide predictive distributions, so frozen models are hard to tell apart
-    noisy = make_pendulum_dataset(noise=0.1, source=EMBEDDED_DATASETS["Pendulum-v1"])
-    results = {}
-    for regularizer in ("mi", None):
-        model = MoDAP(
-            "MlpGruPolicy",
-            "Pendulum-v1",
-            dataset=noisy,
-            n_models=3,
-            n_init_models=4,
-            rollout_batch_size=1000,
-            rollout_freq=100,
-            batch_size=128,
-            diversity_regularizer=regularizer,
-            diversity_coef=0.3,
-            model_update_steps=20,
-            diversity_batch_size=128,
-            policy_kwargs=dict(net_arch=[64, 64], gru_hidden_size=16),
-            dynamics_kwargs=dict(net_arch=[64, 64], max_epochs=30),
-            seed=0,
-        )
-        model.pretrain_dynamics()
-        holdout = model.dynamics.holdout_indices
-        nll_before = model.dynamics.evaluate_nll(model.offline_data, holdout)
-        model.learn(601)
-        nll_after = model.dynamics.evaluate_nll(model.offline_data, holdout)
-        results[regularizer] = (model.dynamics_stats["posterior_accuracy"], nll_before, nll_after)
-    accuracy_mi, nll_before, nll_after = results["mi"]
-    accuracy_off = results[None][0]
-    assert accuracy_mi > accuracy_off + 0.15, results
-    assert abs(nll_after - nll_before) <= 0.1 * abs(nll_before), results
+def test_diversity_regularizer_diversifies_deterministic_models(tmp_path):
+    """On deterministic data (the embedded Pendulum), MI training makes the elites disagree where the policy's
+    rollouts go, at little cost in data fit; the literal scoring (each elite's own std) is saturated there."""
+    settings = dict(
+        n_models=3, n_init_models=4, rollout_batch_size=1000, rollout_freq=150, batch_size=128, diversity_coef=1.5,
+        model_update_steps=50, diversity_batch_size=200, policy_kwargs=dict(net_arch=[64, 64], gru_hidden_size=16), seed=0,
+    )  # fmt: skip
+    dataset = EMBEDDED_DATASETS["Pendulum-v1"]
+    pretrained = MoDAP(
+        "MlpGruPolicy", "Pendulum-v1", dataset=dataset, dynamics_kwargs=dict(net_arch=[64, 64], max_epochs=30), **settings
+    )
+    pretrained.pretrain_dynamics()
+    pretrained.dynamics.save(str(tmp_path / "ensemble.pt"))
+    models = {}
+    for name, regularizer in (("none", None), ("literal", "mi_literal"), ("mi", "mi")):
+        models[name] = MoDAP(
+            "MlpGruPolicy", "Pendulum-v1", dataset=dataset, diversity_regularizer=regularizer,
+            dynamics=str(tmp_path / "ensemble.pt"), **settings,
+        )  # fmt: skip
+        models[name].learn(601)
+    # the same points for every model: steps of the frozen models' rollouts (off the data's support) and the data
+    segments = models["none"].model_buffer.sample(2000, generator=th.Generator().manual_seed(0))
+    obs, actions = segments.observations[:, 1:].reshape(-1, 3), segments.actions.reshape(-1, 1) * 2.0
+    data = models["none"].real_buffer.data
+    index = np.random.default_rng(0).choice(data.n_transitions, 3000, replace=False)
+    off_support, in_support_mse = {}, {}
+    for name, model in models.items():
+        off_support[name] = model.dynamics.disagreement(obs, actions).mean().item()
+        mean, _ = model.dynamics.predict(data.observations[index], data.actions[index])
+        in_support_mse[name] = float(((mean[:, :, :-1] - data.next_observations[index]) ** 2).mean())
+    assert off_support["mi"] >= 2.0 * off_support["none"], off_support
+    assert in_support_mse["mi"] <= 1.1 * in_support_mse["none"], in_support_mse
+    assert off_support["literal"] < 2.0 * off_support["none"], off_support  # today's regulariser falls short
+    assert models["mi"].dynamics_stats["grad_norm_ratio"] > 0.05  # L_div moves the models
 
 
 @pytest.mark.skipif(not th.cuda.is_available(), reason="needs CUDA")

@@ -30,7 +30,9 @@ def test_rollout_shapes_and_fields() -> None:
     assert segments.actions.abs().max() <= 1.0  # the policy's squashed scale
     assert (segments.masks == 1).all() and (segments.terminations == 0).all()
     assert all(t.dtype == th.float32 for t in segments)
-    assert set(stats) == {"reward_mean", "termination_rate"} and stats["termination_rate"] == 0.0
+    assert set(stats) == {"reward_mean", "termination_rate", "data_reward_mean", "reward_gap"}
+    assert stats["termination_rate"] == 0.0
+    assert stats["reward_gap"] == pytest.approx(stats["reward_mean"] - float(ensemble.data_reward_mean))
     # the segments fit the FIFO buffer as they are
     buffer = SegmentBuffer(64, 4, OBS_DIM, ACT_DIM, HIDDEN, th.device("cpu"))
     buffer.add(segments)

@@ -10,6 +10,7 @@ from gymnasium.envs.registration import EnvSpec
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_modap.common import termination
+from sb3_modap.common.d4rl import MUJOCO_DATASET_NAMES
 from sb3_modap.common.termination import (
     TERMINATION_FNS,
     get_termination_fn,
@@ -108,7 +109,16 @@ def test_inverted_double_pendulum(env_id):
     assert (done != terminated).sum() <= max(1, 0.01 * terminated.sum())
 
 
-@pytest.mark.parametrize("env_id", ["HalfCheetah-v5", "Swimmer-v5", "Reacher-v5", "Pusher-v5", "HalfCheetah-v4"])
+NEVER_TERMINATING = ["HalfCheetah-v5", "Swimmer-v5", "Reacher-v5", "Pusher-v5", "HumanoidStandup-v5", "HalfCheetah-v4"]
+
+
+def test_every_mujoco_dataset_env_is_checked_against_the_env():
+    # the envs of Minari's mujoco/* datasets (and of the zoo configs): each rule is checked on the real v5 env here
+    checked = {env_id for env_id, _ in TERMINATING_CASES} | set(NEVER_TERMINATING) | {"InvertedDoublePendulum-v5"}
+    assert {f"{name}-v5" for name in MUJOCO_DATASET_NAMES} <= checked
+
+
+@pytest.mark.parametrize("env_id", NEVER_TERMINATING)
 @pytest.mark.filterwarnings("ignore:.*is out of date")
 def test_never_terminating_envs(env_id):
     data = collect(env_id, n_steps=300)

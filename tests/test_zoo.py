@@ -4,19 +4,28 @@ import argparse
 import importlib.util
 import inspect
 import os
+import pickle
 import re
+import shutil
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
+import gymnasium as gym
+import numpy as np
 import optuna
 import pytest
 import rl_zoo3
 import yaml
+from rl_zoo3.exp_manager import ExperimentManager
 from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
 
 from sb3_modap import MoDAP
+from sb3_modap.common.d4rl import MUJOCO_DATASET_NAMES, mujoco_dataset_id
+from sb3_modap.common.data import default_dataset_id
 from sb3_modap.common.embedded import EMBEDDED_DATASETS
+from sb3_modap.common.termination import get_termination_fn
 from sb3_modap.zoo import (
     ModapExperimentManager,
     conf_file,
@@ -178,7 +187,9 @@ def test_sampler(seed):
 @pytest.mark.parametrize("name", ["modap.yml", "modap_low_data.yml"])
 def test_configs(name):
     path = conf_file(name)
-    assert path == ROOT / "zoo_configs" / name
+    # package data; the top-level zoo_configs/ links to the same files
+    assert path == ROOT / "sb3_modap" / "zoo_configs" / name
+    assert (ROOT / "zoo_configs" / name).resolve() == path.resolve()
     with open(path) as file:
         configs = yaml.safe_load(file)
     assert {ENV_ID, "Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"} <= set(configs)
@@ -217,8 +228,81 @@ def test_with_defaults():
     assert with_defaults(["-f", "runs"], "record_video") == ["--algo", "modap", "-f", "runs"]
 
 
+def test_every_minari_mujoco_env_has_a_config():
+    with open(conf_file("modap.yml")) as file:
+        configs = yaml.safe_load(file)
+    for name in MUJOCO_DATASET_NAMES:
+        env_id = f"{name}-v5"
+        assert configs[env_id]["dataset"] == mujoco_dataset_id(env_id) == default_dataset_id(env_id), env_id
+        gym.spec(env_id)  # a real Gymnasium env
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # a termination rule is known (checked against the env in test_termination)
+            get_termination_fn(env_id)
+
+
 def test_normalize_is_refused(tmp_path):
-    manager = ModapExperimentManager(argparse.Namespace(), "modap", ENV_ID, str(tmp_path))
-    with pytest.raises(ValueError, match="normalize must be False"):
-        manager._preprocess_normalization({"normalize": True})
-    assert manager._preprocess_normalization({"normalize": False}) == {}
+    # MoDAP's own check of the env (VecNormalize normalising observations): no zoo-specific patch
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    result = subprocess.run(
+        [sys.executable, "-m", "sb3_modap.train", "--env", ENV_ID, "-n", "10", "-params", "normalize:True"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert result.returncode != 0
+    assert "VecNormalize with norm_obs=True" in result.stderr
+    assert not hasattr(ModapExperimentManager, "_preprocess_normalization") or (
+        ModapExperimentManager._preprocess_normalization is ExperimentManager._preprocess_normalization
+    )
+
+
+def test_evaluations_hold_normalized_scores(trained):
+    with np.load(trained.run_dir / "evaluations.npz") as file:
+        results, scores = file["results"], file["normalized_results"]
+    model = MoDAP.load(trained.run_dir / f"{ENV_ID}.zip")
+    assert results.shape == scores.shape == (2, 1)
+    np.testing.assert_allclose(scores, model.normalized_score(results))
+
+
+@pytest.mark.parametrize("key", ["results", "normalized_results"])
+def test_all_plots_reads_modap_logs(trained, key):
+    # rl_zoo3's plots, in returns or in normalised units, over two runs (the run's log twice: rl_zoo3's table needs
+    # more than one value when there is one evaluation episode)
+    for run in (1, 2):
+        run_dir = trained.workdir / "plots" / "modap" / f"{ENV_ID}_{run}"
+        run_dir.mkdir(parents=True, exist_ok=True)
+        shutil.copy(trained.run_dir / "evaluations.npz", run_dir)
+    output = trained.workdir / f"plots_{key}"
+    run_module(
+        "rl_zoo3.plots.all_plots",
+        *("-a", "modap", "-e", ENV_ID, "-f", "plots", "-k", key, "--no-display", "-o", str(output), "--no-million"),
+        cwd=trained.workdir,
+    )
+    with open(f"{output}.pkl", "rb") as file:
+        results = pickle.load(file)
+    curve = results[ENV_ID]["MODAP-plots"]
+    with np.load(trained.run_dir / "evaluations.npz") as file:
+        np.testing.assert_allclose(curve["mean"], file[key].mean(axis=1))
+    assert curve["timesteps"].tolist() == [50, 100]
+
+
+@pytest.mark.slow
+def test_configs_found_in_a_target_install(tmp_path):
+    # a regular (non-editable) install into a folder: the configurations come as package data. Built from a copy of
+    # the sources, so that setuptools' build/ folder is not left in the checkout.
+    source = tmp_path / "src"
+    files = ("setup.cfg", "pyproject.toml", "README.md", "sb3_modap", "zoo_configs")
+    for name in files:
+        if (ROOT / name).is_dir() and not (ROOT / name).is_symlink():
+            shutil.copytree(ROOT / name, source / name, ignore=shutil.ignore_patterns("__pycache__"))
+        else:
+            (source / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(ROOT / name, source / name, follow_symlinks=False)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation", "--target", str(tmp_path / "site"),
+         "--quiet", str(source)],
+        check=True, capture_output=True, timeout=600,
+    )  # fmt: skip
+    code = "from sb3_modap.zoo import conf_file; print(conf_file('modap.yml')); print(conf_file('modap_low_data.yml'))"
+    env = dict(os.environ, PYTHONPATH=str(tmp_path / "site"))
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, check=True)
+    paths = out.stdout.split()
+    assert all(Path(path).is_file() and path.startswith(str(tmp_path / "site")) for path in paths), out.stdout

@@ -6,6 +6,9 @@ buffer's sample concatenated with the model buffer's (:func:`concat_segments`).
 
 from __future__ import annotations
 
+import copy
+from typing import Any
+
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -73,6 +76,8 @@ class OfflineSegmentBuffer:
         self.window_mask = tensor(window_mask.astype(np.float32))
         self.actor_hidden = th.zeros(data.n_transitions, hidden_size, device=self.device)
         self.critic_hidden = th.zeros(data.n_transitions, hidden_size, device=self.device)
+        # the encoders' weights of the last refresh (CPU copies): a resumed run recomputes the same states from them
+        self.hidden_encoder_states: tuple[dict[str, th.Tensor], dict[str, th.Tensor]] | None = None
 
     def __len__(self) -> int:
         return self.data.n_transitions
@@ -114,8 +119,31 @@ class OfflineSegmentBuffer:
             rewards=self.rewards[index],
         )
 
+    def returns_to_go(self, gamma: float) -> th.Tensor:
+        """
+        The data's discounted Monte-Carlo return from each transition to its episode's end: ``(N,)``.
+
+        A truncated episode's return stops at its last step, so it underestimates the infinite-horizon value there.
+
+        :param gamma: discount factor
+        :return: the returns, on the buffer's device
+        """
+        data = self.data
+        # sum_{i >= t} gamma^(i - t) r_i within each episode, from suffix sums of gamma^step * r (float64: long episodes)
+        weighted = np.power(gamma, data.step_index, dtype=np.float64) * data.rewards
+        suffix = np.cumsum(weighted[::-1])[::-1]
+        ends = data.episode_starts + data.episode_lengths  # one past each episode's last transition
+        after_end = np.append(suffix, 0.0)[ends[data.episode_index]]
+        returns = (suffix - after_end) / np.power(gamma, data.step_index, dtype=np.float64)
+        return th.as_tensor(returns.astype(np.float32), device=self.device)
+
     @th.no_grad()
-    def refresh_hidden(self, actor_encoder: GruEncoder, critic_encoder: GruEncoder) -> None:
+    def refresh_hidden(
+        self,
+        actor_encoder: GruEncoder,
+        critic_encoder: GruEncoder,
+        encoder_states: tuple[dict[str, th.Tensor], dict[str, th.Tensor]] | None = None,
+    ) -> None:
         """
         Recompute the GRU states before every real observation, running each encoder over whole episodes.
 
@@ -123,8 +151,18 @@ class OfflineSegmentBuffer:
 
         :param actor_encoder: the actor's GRU encoder
         :param critic_encoder: the critics' GRU encoder
+        :param encoder_states: weights to run the encoders with instead of their own (copies are made): those of
+            :attr:`hidden_encoder_states` saved with a run, so that a resumed run recomputes the same states
         """
+        if encoder_states is not None:
+            actor_encoder, critic_encoder = copy.deepcopy(actor_encoder), copy.deepcopy(critic_encoder)
+            for encoder, state in zip((actor_encoder, critic_encoder), encoder_states):
+                encoder.load_state_dict(state)
         data = self.data
+        self.hidden_encoder_states = tuple(  # type: ignore[assignment]
+            {name: value.detach().cpu().clone() for name, value in encoder.state_dict().items()}
+            for encoder in (actor_encoder, critic_encoder)
+        )
         max_len = int(data.episode_lengths.max())
         steps = th.arange(max_len, device=self.device)
         starts = th.as_tensor(data.episode_starts, device=self.device)
@@ -184,6 +222,61 @@ class SegmentBuffer:
             self.storage[name][index] = value.detach().to(self.device, th.float32)
         self.full = self.full or self.pos + n >= self.capacity
         self.pos = (self.pos + n) % self.capacity
+
+    def state_dict(self) -> dict[str, Any]:
+        """The buffer's contents and position, on the CPU (what ``save_replay_buffer`` writes)."""
+        return {
+            "capacity": self.capacity,
+            "rollout_length": self.rollout_length,
+            "pos": self.pos,
+            "full": self.full,
+            "storage": {name: value.cpu() for name, value in self.storage.items()},
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Any], capacity: int, *sizes: int, device: th.device) -> SegmentBuffer:
+        """
+        A buffer of ``capacity`` holding :meth:`state_dict`'s segments: the newest that fit, oldest first.
+
+        :param state: a saved state
+        :param capacity: the new buffer's capacity (the saved one's may differ)
+        :param sizes: ``rollout_length, obs_dim, action_dim, hidden_size`` of the new buffer
+        :param device: torch device
+        :return: the buffer
+        """
+        rollout_length, obs_dim, action_dim, hidden_size = sizes
+        if int(state["rollout_length"]) != rollout_length:
+            raise ValueError(
+                f"The saved model segments have rollout_length={state['rollout_length']}, the model {rollout_length}."
+            )
+        saved = cls(int(state["capacity"]), rollout_length, obs_dim, action_dim, hidden_size, device)
+        saved.load_state_dict(state)
+        if saved.capacity == capacity:
+            return saved
+        order = th.arange(saved.pos)
+        if saved.full:
+            order = th.cat([th.arange(saved.pos, saved.capacity), order])
+        resized = cls(capacity, rollout_length, obs_dim, action_dim, hidden_size, device)
+        resized.add(SegmentSamples(**{name: value[order.to(device)] for name, value in saved.storage.items()}))
+        return resized
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """
+        Restore :meth:`state_dict`'s contents (onto this buffer's device).
+
+        :param state: a state of a buffer with the same capacity, segment length and sizes
+        """
+        for name, value in self.storage.items():
+            saved = state["storage"].get(name)
+            if saved is None or tuple(saved.shape) != tuple(value.shape):
+                raise ValueError(
+                    f"The saved segments' {name} have shape {None if saved is None else tuple(saved.shape)}, this "
+                    f"buffer's {tuple(value.shape)}: the buffer was saved with other sizes (capacity, rollout_length, "
+                    "spaces or gru_hidden_size)."
+                )
+        for name, value in self.storage.items():
+            value.copy_(state["storage"][name])
+        self.pos, self.full = int(state["pos"]), bool(state["full"])
 
     def sample(self, batch_size: int, generator: th.Generator | None = None) -> SegmentSamples:
         """Uniformly sampled segments."""

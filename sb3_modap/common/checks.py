@@ -43,3 +43,21 @@ def as_float(
     if value < low or value > high or (low_open and value == low) or (high_open and value == high):
         raise ValueError(f"{name} must be in {interval}, got {value!r}")
     return value
+
+
+def check_numbers(
+    arguments: dict[str, Any],
+    integers: dict[str, int],
+    reals: dict[str, tuple[float, float, bool, bool]],
+) -> dict[str, Any]:
+    """
+    Check named numeric arguments with :func:`as_int` and :func:`as_float`.
+
+    :param arguments: the values, by name (e.g. a constructor's ``locals()``)
+    :param integers: integer arguments and their minimum
+    :param reals: real arguments and their interval ``(low, high, low_open, high_open)``
+    :return: the checked values, by name
+    """
+    checked: dict[str, Any] = {name: as_int(name, arguments[name], low) for name, low in integers.items()}
+    checked.update({name: as_float(name, arguments[name], *interval) for name, interval in reals.items()})
+    return checked

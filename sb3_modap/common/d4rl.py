@@ -25,15 +25,20 @@ D4RL_REFERENCE_SCORES: dict[str, tuple[float, float]] = {
     "Ant": (-325.6, 3879.7),
 }
 
-#: Minari's MuJoCo datasets ``mujoco/<name>/<kind>-v0``: the ``<name>`` of each Gymnasium env name.
+#: Minari's MuJoCo datasets ``mujoco/<name>/<kind>-v0``: the ``<name>`` of each Gymnasium env name (every env has
+#: ``medium`` and ``expert`` datasets; Ant, HalfCheetah, Hopper, Humanoid, HumanoidStandup and Walker2d also ``simple``).
 MUJOCO_DATASET_NAMES: dict[str, str] = {
-    "Hopper": "hopper",
-    "HalfCheetah": "halfcheetah",
-    "Walker2d": "walker2d",
     "Ant": "ant",
+    "HalfCheetah": "halfcheetah",
+    "Hopper": "hopper",
     "Humanoid": "humanoid",
-    "InvertedPendulum": "invertedpendulum",
+    "HumanoidStandup": "humanoidstandup",
     "InvertedDoublePendulum": "inverteddoublependulum",
+    "InvertedPendulum": "invertedpendulum",
+    "Pusher": "pusher",
+    "Reacher": "reacher",
+    "Swimmer": "swimmer",
+    "Walker2d": "walker2d",
 }
 
 # Minari's MuJoCo datasets were recorded on the v5 envs, and are at version 0.

@@ -7,6 +7,7 @@ float64, which some torch pipelines silently fail to fit).
 
 from __future__ import annotations
 
+import difflib
 import os
 import socket
 import threading
@@ -21,6 +22,7 @@ from gymnasium import spaces
 # MUJOCO_DATASET_NAMES stays importable from here, where it used to live
 from sb3_modap.common.d4rl import MUJOCO_DATASET_NAMES as MUJOCO_DATASET_NAMES
 from sb3_modap.common.d4rl import RECIPE_DATASETS, mujoco_dataset_id, mujoco_env_id
+from sb3_modap.common.env_ids import split_env_id
 
 # Hosts behind Minari's remotes (``MINARI_REMOTE``), probed before a download so that no network means a quick error.
 _REMOTE_HOSTS = {"hf": "huggingface.co", "gcp": "storage.googleapis.com"}
@@ -81,11 +83,40 @@ def _remote_reachable(timeout: float) -> bool:
     return bool(reachable)
 
 
-def _collect_hint(dataset_id: str) -> str:
-    """A collect command for the env the id names (when it names one), writing under a ``local/`` namespace."""
+def _known_dataset_ids() -> list[str]:
+    """Ids a typo may have meant: the local ones, the embedded ones and Minari's MuJoCo datasets."""
+    from sb3_modap.common.embedded import EMBEDDED_DATASETS
+
+    remote = [f"mujoco/{name}/{kind}-v0" for name in MUJOCO_DATASET_NAMES.values() for kind in ("simple", "medium", "expert")]
+    return sorted({*_local_dataset_ids(), *EMBEDDED_DATASETS.values(), *remote})
+
+
+def _did_you_mean(dataset_id: str) -> str:
+    close = difflib.get_close_matches(dataset_id, _known_dataset_ids(), n=3, cutoff=0.75)
+    return f"Did you mean {' or '.join(repr(c) for c in close)}?\n" if close else ""
+
+
+def _env_of_dataset_id(dataset_id: str) -> str | None:
+    """The env a dataset id names: a MuJoCo one, or that of an embedded dataset of the same namespace."""
+    from sb3_modap.common.embedded import EMBEDDED_DATASETS
+
+    namespace = dataset_id.rpartition("/")[0]
+    for env_id, embedded in EMBEDDED_DATASETS.items():
+        if namespace and embedded.rpartition("/")[0] == namespace:
+            return env_id
+    return mujoco_env_id(dataset_id)
+
+
+def _collect_hint(dataset_id: str, env_id: str | None = None) -> str:
+    """A collect command for the env (given, or named by the id), writing under a ``local/`` namespace."""
     parts = dataset_id.split("/")
-    env_id = mujoco_env_id(dataset_id) or "<EnvId>"
-    local = f"local/{parts[-2]}" if len(parts) >= 2 else "local/<env>"
+    env_id = env_id or _env_of_dataset_id(dataset_id) or "<EnvId>"
+    if len(parts) >= 2:
+        local = f"local/{parts[-2]}"
+    elif env_id != "<EnvId>":
+        local = f"local/{split_env_id(env_id)[1].lower()}"
+    else:
+        local = "local/<env>"
     return (
         f"Make a D4RL-style set locally ({', '.join(RECIPE_DATASETS)}) with:\n"
         f"  python -m sb3_modap.collect --recipe d4rl --env {env_id} --dataset-id {local}\n"
@@ -94,16 +125,18 @@ def _collect_hint(dataset_id: str) -> str:
     )
 
 
-def _not_found_message(dataset_id: str, reason: str) -> str:
+def _not_found_message(dataset_id: str, reason: str, env_id: str | None = None) -> str:
     local = _local_dataset_ids()
     listed = "\n".join(f"  - {name}" for name in local) if local else "  (none)"
     return (
-        f"Minari dataset '{dataset_id}' {reason}.\n"
-        f"Local datasets (in {minari.storage.get_dataset_path()}):\n{listed}\n" + _collect_hint(dataset_id)
+        f"Minari dataset '{dataset_id}' {reason}.\n{_did_you_mean(dataset_id)}"
+        f"Local datasets (in {minari.storage.get_dataset_path()}):\n{listed}\n" + _collect_hint(dataset_id, env_id)
     )
 
 
-def resolve_dataset(dataset: str | minari.MinariDataset, download: bool = True, timeout: float = 5.0) -> minari.MinariDataset:
+def resolve_dataset(
+    dataset: str | minari.MinariDataset, download: bool = True, timeout: float = 5.0, env_id: str | None = None
+) -> minari.MinariDataset:
     """
     Return the Minari dataset named by ``dataset``.
 
@@ -113,6 +146,7 @@ def resolve_dataset(dataset: str | minari.MinariDataset, download: bool = True, 
     :param dataset: a Minari dataset id (``"mujoco/hopper/medium-v0"``) or a ``minari.MinariDataset``
     :param download: whether to try Minari's download for ids that are not local
     :param timeout: seconds to wait for the remote before giving up
+    :param env_id: the env the dataset is for, when known (named in the not-found hint)
     :return: the dataset
     """
     if isinstance(dataset, minari.MinariDataset):
@@ -125,7 +159,8 @@ def resolve_dataset(dataset: str | minari.MinariDataset, download: bool = True, 
         minari.dataset.minari_dataset.parse_dataset_id(dataset)
     except Exception as exc:
         raise DatasetNotFoundError(
-            f"'{dataset}' is not a valid Minari dataset id: ids look like 'namespace/name-vN', e.g. 'mujoco/hopper/medium-v0'."
+            f"'{dataset}' is not a valid Minari dataset id: ids look like 'namespace/name-vN', e.g. "
+            f"'mujoco/hopper/medium-v0'. {_did_you_mean(dataset)}".rstrip()
         ) from exc
     ensure_embedded_dataset(dataset)
     if dataset in _local_dataset_ids() or os.path.exists(os.path.join(minari.storage.get_dataset_path(dataset), "data")):
@@ -134,24 +169,26 @@ def resolve_dataset(dataset: str | minari.MinariDataset, download: bool = True, 
         except Exception as exc:
             raise DatasetError(f"Minari dataset '{dataset}' exists locally but could not be loaded: {exc}") from exc
     if not download:
-        raise DatasetNotFoundError(_not_found_message(dataset, "is not in the local Minari store"))
+        raise DatasetNotFoundError(_not_found_message(dataset, "is not in the local Minari store", env_id))
     if _downloads_disabled():
         raise DatasetNotFoundError(
             _not_found_message(
-                dataset, "is not in the local Minari store (downloads are disabled by SB3_MODAP_OFFLINE/HF_HUB_OFFLINE)"
+                dataset,
+                "is not in the local Minari store (downloads are disabled by SB3_MODAP_OFFLINE/HF_HUB_OFFLINE)",
+                env_id,
             )
         )
     if not _remote_reachable(timeout):
         raise DatasetNotFoundError(
             _not_found_message(
-                dataset, f"is not in the local Minari store and Minari's remote did not answer within {timeout:g} s"
+                dataset, f"is not in the local Minari store and Minari's remote did not answer within {timeout:g} s", env_id
             )
         )
     try:
         minari.download_dataset(dataset)
         return minari.load_dataset(dataset)
     except Exception as exc:
-        raise DatasetNotFoundError(_not_found_message(dataset, f"could not be downloaded ({exc})")) from exc
+        raise DatasetNotFoundError(_not_found_message(dataset, f"could not be downloaded ({exc})", env_id)) from exc
 
 
 def check_spaces(dataset: minari.MinariDataset, observation_space: spaces.Space, action_space: spaces.Space) -> None:

@@ -9,7 +9,7 @@ from typing import Any
 
 import torch as th
 
-from sb3_modap.common.dynamics import DynamicsEnsemble
+from sb3_modap.common.dynamics import DynamicsEnsemble, ModelStep
 from sb3_modap.common.recurrent.policies import MlpGruPolicy
 from sb3_modap.common.termination import TerminationFn, never_terminate
 from sb3_modap.common.type_aliases import SegmentSamples
@@ -59,36 +59,87 @@ class MutualInformationRegularizer(DiversityRegularizer):
     ``log p(tau) - log p(tau | m) = logsumexp_m' l_m'(tau) - log n - l_m(tau)``,
 
     and the loss is its mean over trajectories and generating models. Log-likelihoods are computed in the
-    normalised target space (the change of units is the same for every ``m'`` and cancels as well). Per-step
-    log-likelihoods are clamped to ``[-log_prob_clip, log_prob_clip]`` before summing, so that one far-off
-    prediction cannot dominate the posterior with an exploding gradient. Steps after a predicted termination
-    do not count.
+    normalised target space (the change of units is the same for every ``m'`` and cancels as well), divided by
+    ``temperature``. Per-step log-likelihoods are clamped to ``[-log_prob_clip, log_prob_clip]`` before summing, so
+    that one far-off prediction cannot dominate the posterior with an exploding gradient. Steps after a predicted
+    termination do not count.
+
+    **Scoring.** ``"literal"`` scores with each elite's own Gaussian, ``P_m' = N(mu_m', sigma_m'^2)``: the paper's
+    Eq. 4 as written. On deterministic data (MuJoCo) pre-trained elites predict stds far below the differences
+    between their means, so each rollout is identified almost surely from the start, ``-log posterior ~ 0`` and the
+    loss has no gradient: it trains the same models as no regulariser. ``"epistemic"`` (the default) scores every
+    elite with one shared per-dimension scale, the elites' holdout RMSE of the mean prediction
+    (:attr:`DynamicsEnsemble.epistemic_std`): ``l_m'(tau) = -sum_t ||(y_t - mu_m'(s_t, a_t)) / sigma_epi||^2 / 2``
+    (the normalising constants are the same for every ``m'`` and cancel). It is the posterior of the generating
+    model when each model's prediction is known only up to the error the data leave, so two models count as
+    different where their means differ by more than the models' error on held-out data, and the loss keeps a
+    gradient until they do. The policy terms still cancel (the scale does not depend on ``m'``). When the models
+    are right (exact means, homoscedastic noise), the holdout RMSE is the noise std and both scorings agree.
 
     :param rollout_length: ``k`` (``None``: the algorithm's ``rollout_length``)
     :param log_prob_clip: bound of the per-step log-likelihoods
     :param obs_clip_margin: widening of the state clipping range, as in the rollout generator
+    :param scoring: ``"epistemic"`` (shared holdout-error scale) or ``"literal"`` (each elite's own std, Eq. 4)
+    :param temperature: log-likelihoods are divided by it (``> 1`` softens a saturated posterior)
+    :param detach_states: score each generated step as a function of its own prediction only (no gradient through
+        the model states that earlier steps generated)
+    :param first_scored_step: steps before it are generated but not scored (``1``: not the steps taken from the
+        dataset's own states, where ``L_MLE`` already holds the models; the last step is always scored)
     :param obs_margin: deprecated name of ``obs_clip_margin``
     """
+
+    SCORINGS = ("epistemic", "literal")
 
     def __init__(
         self,
         rollout_length: int | None = None,
         log_prob_clip: float = 100.0,
         obs_clip_margin: float = 0.1,
+        scoring: str = "epistemic",
+        temperature: float = 1.0,
+        detach_states: bool = True,
+        first_scored_step: int = 1,
         obs_margin: float | None = None,
     ):
         if obs_margin is not None:
             warnings.warn("obs_margin is deprecated: use obs_clip_margin", DeprecationWarning, stacklevel=2)
             obs_clip_margin = obs_margin
+        if scoring not in self.SCORINGS:
+            raise ValueError(f"scoring must be one of {self.SCORINGS}, got {scoring!r}")
+        if not temperature > 0:
+            raise ValueError(f"temperature must be > 0, got {temperature!r}")
         self.rollout_length = rollout_length
         self.log_prob_clip = log_prob_clip
         self.obs_clip_margin = obs_clip_margin
+        self.scoring = scoring
+        self.temperature = float(temperature)
+        self.detach_states = detach_states
+        self.first_scored_step = first_scored_step
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        # zips written by 0.1.0 pickled the margin under its old name
+        # zips written by 0.1.0 pickled the margin under its old name, and scored literally
         if "obs_margin" in state:
             state["obs_clip_margin"] = state.pop("obs_margin")
+        state.setdefault("scoring", "literal")
+        state.setdefault("temperature", 1.0)
+        state.setdefault("detach_states", False)
+        state.setdefault("first_scored_step", 0)
         self.__dict__.update(state)
+
+    def step_log_likelihood(self, dynamics: DynamicsEnsemble, step: ModelStep) -> th.Tensor:
+        """
+        Every elite's log-likelihood of each row's generated target, as this regulariser scores it.
+
+        :param dynamics: the ensemble
+        :param step: a :meth:`DynamicsEnsemble.step`
+        :return: ``(n_models, batch)``, divided by ``temperature`` and clamped
+        """
+        target = step.target.unsqueeze(0)
+        if self.scoring == "epistemic":
+            log_lik = -0.5 * ((target - step.mean) / dynamics.epistemic_std).square().sum(-1)
+        else:
+            log_lik = dynamics.normalized_log_prob(target, step.mean, step.logstd)
+        return (log_lik / self.temperature).clamp(-self.log_prob_clip, self.log_prob_clip)
 
     def loss(
         self,
@@ -97,29 +148,37 @@ class MutualInformationRegularizer(DiversityRegularizer):
         start: SegmentSamples,
         termination_fn: TerminationFn = never_terminate,
     ) -> tuple[th.Tensor, dict[str, float]]:
+        if self.scoring == "epistemic" and not bool(th.isfinite(dynamics.epistemic_std).all()):
+            raise ValueError(
+                "The ensemble has no holdout errors (saved before sb3-modap 0.2.0?): call dynamics.set_holdout_errors(data) "
+                "or refit it, or use MutualInformationRegularizer(scoring='literal')."
+            )
         n_models, batch = dynamics.n_models, len(start.previous_actions)
         k = self.rollout_length or start.actions.shape[1]
         device = start.observations.device
         # one trajectory per (generating model, start), flattened generator-major: (n_models * batch, ...)
+        first_scored = min(self.first_scored_step, k - 1)  # a one-step rollout still scores its step
         generator_index = th.arange(n_models, device=device).repeat_interleave(batch)
         obs = start.observations[:, 0].repeat(n_models, 1)
         previous = start.previous_actions.repeat(n_models, 1)
         hidden = start.actor_hidden.repeat(n_models, 1)
         alive = th.ones(n_models, batch, device=device)
         log_lik = th.zeros(n_models, n_models, batch, device=device)  # (generator m, scorer m', batch)
-        for _ in range(k):
+        for t in range(k):
             with th.no_grad():
                 scaled_action, hidden = policy.actor.step(obs.detach(), previous, hidden)
             action = policy.unscale_action_tensor(scaled_action)
             # every elite scores every trajectory's step: mean, logstd (scorer, generator * batch, out)
             step = dynamics.step(obs, action, generator_index, self.obs_clip_margin)
-            step_ll = dynamics.normalized_log_prob(step.target.unsqueeze(0), step.mean, step.logstd)
-            step_ll = step_ll.clamp(-self.log_prob_clip, self.log_prob_clip).reshape(n_models, n_models, batch)
-            log_lik = log_lik + step_ll.transpose(0, 1) * alive.unsqueeze(1)
+            step_ll = self.step_log_likelihood(dynamics, step).reshape(n_models, n_models, batch)
+            if t >= first_scored:
+                log_lik = log_lik + step_ll.transpose(0, 1) * alive.unsqueeze(1)
             with th.no_grad():
                 terminated = termination_fn(obs, action, step.next_obs).float().reshape(n_models, batch)
             alive = alive * (1.0 - terminated)
-            obs, previous = step.next_obs, scaled_action
+            # detached: each step's prediction is pushed for that step's identifiability only, not through the states
+            # it led to (which would pull on the predictions at the data's own states, step 0)
+            obs, previous = (step.next_obs.detach() if self.detach_states else step.next_obs), scaled_action
         diagonal = th.arange(n_models, device=device)
         log_posterior = log_lik[diagonal, diagonal] - th.logsumexp(log_lik, dim=1)  # (generator, batch)
         loss = -(log_posterior.mean()) - math.log(n_models)
@@ -131,8 +190,8 @@ def make_diversity_regularizer(
     regularizer: str | DiversityRegularizer | None, obs_clip_margin: float = 0.1
 ) -> DiversityRegularizer | None:
     """
-    :param regularizer: ``"mi"`` (or ``"mutual_information"``), ``None`` (or ``"none"``, ``"maple"``: no regulariser,
-        MAPLE-style frozen models) or an instance
+    :param regularizer: ``"mi"`` (or ``"mutual_information"``), ``"mi_literal"`` (Eq. 4 as written: each elite's own
+        std), ``None`` (or ``"none"``, ``"maple"``: no regulariser, MAPLE-style frozen models) or an instance
     :param obs_clip_margin: state clipping margin given to a regulariser made from a name
     :return: the regulariser instance, or ``None``
     """
@@ -140,9 +199,14 @@ def make_diversity_regularizer(
         return regularizer
     if isinstance(regularizer, str) and regularizer.lower() in ("mi", "mutual_information"):
         return MutualInformationRegularizer(obs_clip_margin=obs_clip_margin)
+    if isinstance(regularizer, str) and regularizer.lower().replace("-", "_") == "mi_literal":
+        # the paper's Eq. 4 as written: each elite scores with its own std, all k steps, gradients through the states
+        return MutualInformationRegularizer(
+            obs_clip_margin=obs_clip_margin, scoring="literal", detach_states=False, first_scored_step=0
+        )
     if isinstance(regularizer, str) and regularizer.lower() in ("none", "maple"):
         return None
     raise ValueError(
-        f"Unknown diversity_regularizer {regularizer!r}: use 'mi' (MoDAP), None (MAPLE-style) "
+        f"Unknown diversity_regularizer {regularizer!r}: use 'mi' (MoDAP), 'mi_literal', None (MAPLE-style) "
         "or an instance of sb3_modap.common.diversity.DiversityRegularizer."
     )

@@ -17,7 +17,9 @@ from torch import nn
 from torch.nn import functional as F
 from tqdm.auto import tqdm
 
-from sb3_modap.common.data import OfflineData
+from sb3_modap.common.data import DatasetError, OfflineData
+from sb3_modap.common.divergence import NonFiniteError, non_finite_tensors
+from sb3_modap.common.save_util import atomic_path, writable_error
 
 
 class ModelStep(NamedTuple):
@@ -90,8 +92,10 @@ class DynamicsEnsemble(nn.Module):
     obs_high: th.Tensor
     reward_low: th.Tensor
     reward_high: th.Tensor
+    data_reward_mean: th.Tensor
     elite_indices: th.Tensor
     holdout_mse: th.Tensor
+    holdout_mse_by_dim: th.Tensor
     fitted: th.Tensor
     hidden_layers: nn.ModuleList
     output_layer: EnsembleLinear
@@ -140,12 +144,20 @@ class DynamicsEnsemble(nn.Module):
         self.register_buffer("obs_high", th.full((obs_dim,), np.inf))
         self.register_buffer("reward_low", th.tensor(-np.inf))
         self.register_buffer("reward_high", th.tensor(np.inf))
+        self.register_buffer("data_reward_mean", th.tensor(np.nan))
         self.register_buffer("elite_indices", th.arange(n_models))
         self.register_buffer("holdout_mse", th.full((n_init_models,), np.inf))
+        self.register_buffer("holdout_mse_by_dim", th.full((n_init_models, obs_dim + 1), np.nan))
         self.register_buffer("fitted", th.tensor(False))
         self.holdout_indices: np.ndarray | None = None
         self.optimizer = self.make_optimizer()
         self.to(get_device(device))
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
+        # ensembles saved by 0.1.0 have neither per-dimension holdout errors nor the data's mean reward: unknown (NaN)
+        for name in ("holdout_mse_by_dim", "data_reward_mean"):
+            state_dict.setdefault(prefix + name, getattr(self, name).clone())
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @property
     def device(self) -> th.device:
@@ -222,9 +234,11 @@ class DynamicsEnsemble(nn.Module):
         :param members: ``"elites"``, ``"all"`` or an index tensor
         :return: ``(mean, logstd)``, each ``(n_selected, batch, obs_dim + 1)``
         """
-        member_idx = self._members(members)
+        return self._forward((th.cat([obs, actions], dim=-1) - self.input_mean) / self.input_std, self._members(members))
+
+    def _forward(self, x: th.Tensor, member_idx: th.Tensor | None) -> tuple[th.Tensor, th.Tensor]:
+        """:meth:`forward_normalized` from normalised inputs ``[obs, action]``."""
         n_selected = self.n_init_models if member_idx is None else len(member_idx)
-        x = (th.cat([obs, actions], dim=-1) - self.input_mean) / self.input_std
         if x.dim() == 2:
             x = x.unsqueeze(0).expand(n_selected, -1, -1)
         for layer in self.hidden_layers:
@@ -320,9 +334,32 @@ class DynamicsEnsemble(nn.Module):
         :return: scalar loss, summed over members and averaged over samples and dimensions
         """
         mean, logstd = self.forward_normalized(obs, actions, members)
-        target = self.normalize_target(obs, next_obs, rewards)
+        return self._nll(mean, logstd, self.normalize_target(obs, next_obs, rewards))
+
+    def _nll(self, mean: th.Tensor, logstd: th.Tensor, target: th.Tensor) -> th.Tensor:
         nll = (((mean - target) * th.exp(-logstd)) ** 2 + 2 * logstd).mean(dim=(1, 2)).sum()
         return nll + self.logstd_bound_coef * (self.max_logstd.sum() - self.min_logstd.sum())
+
+    def optimize(self, losses: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+        """
+        One optimiser step on the sum of ``losses``, each differentiated apart to report how much it moves the models.
+
+        The graphs of the losses share only the parameters, so the separate backward passes cost what one does.
+
+        :param losses: named scalar losses
+        :return: the gradient norm of each loss over the ensemble's parameters, on the device (no synchronisation)
+        """
+        params = [p for p in self.parameters() if p.requires_grad]
+        total: list[th.Tensor | None] = [None] * len(params)
+        norms = {}
+        for name, loss in losses.items():
+            grads = th.autograd.grad(loss, params, allow_unused=True)
+            norms[name] = th.linalg.vector_norm(th.stack([th.linalg.vector_norm(g) for g in grads if g is not None]))
+            total = [g if t is None else t if g is None else t + g for t, g in zip(total, grads)]
+        for param, grad in zip(params, total):
+            param.grad = grad
+        self.optimizer.step()
+        return norms
 
     # ------------------------------------------------------------------ fitting
     def set_normalizers(self, data: OfflineData) -> None:
@@ -340,8 +377,28 @@ class DynamicsEnsemble(nn.Module):
         all_obs = np.concatenate([data.observations, data.next_observations])
         self.obs_low.copy_(to(all_obs.min(0)))
         self.obs_high.copy_(to(all_obs.max(0)))
+        self.data_reward_mean.copy_(to(data.rewards.mean()))
         self.reward_low.copy_(to(data.rewards.min()))
         self.reward_high.copy_(to(data.rewards.max()))
+
+    def min_transitions(self) -> int:
+        """The fewest transitions :meth:`fit` accepts: ``holdout_ratio`` of them at least one, and one to train on."""
+        needed = max(2, math.ceil(1.0 / self.holdout_ratio)) if self.holdout_ratio > 0 else 2
+        return needed + (int(needed * self.holdout_ratio) < 1)  # the ceil of a float can fall just short
+
+    def check_data_size(self, data: OfflineData) -> None:
+        """
+        Refuse data too small for the holdout split: early stopping and elite selection would read a NaN loss.
+
+        :param data: the offline transitions
+        """
+        needed = self.min_transitions()
+        if data.n_transitions < needed:
+            raise DatasetError(
+                f"Dataset '{data.dataset_id or '<arrays>'}' has {data.n_transitions} transition(s): too few to fit the "
+                f"dynamics ensemble, whose holdout split (holdout_ratio={self.holdout_ratio:g}) needs at least {needed} "
+                "(one or more held out, the rest to train on). Collect more data (python -m sb3_modap.collect)."
+            )
 
     def _tensors(self, data: OfflineData, index: np.ndarray) -> tuple[th.Tensor, ...]:
         return tuple(
@@ -350,15 +407,63 @@ class DynamicsEnsemble(nn.Module):
         )
 
     @th.no_grad()
-    def holdout_losses(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> th.Tensor:
-        """Per-member MSE of the mean prediction in normalised target units, on all members: ``(n_init_models,)``."""
-        mse = th.zeros(self.n_init_models, device=self.device)
+    def holdout_errors(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> th.Tensor:
+        """Per-member, per-dimension MSE of the mean prediction, normalised target units: ``(n_init_models, obs_dim + 1)``."""
+        mse = th.zeros(self.n_init_models, self.obs_dim + 1, device=self.device)
         for start in range(0, len(rewards), 8192):
             sl = slice(start, start + 8192)
             mean, _ = self.forward_normalized(obs[sl], actions[sl], "all")
             target = self.normalize_target(obs[sl], next_obs[sl], rewards[sl])
-            mse += ((mean - target) ** 2).mean(-1).sum(-1)
+            mse += ((mean - target) ** 2).sum(1)
         return mse / len(rewards)
+
+    def holdout_losses(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> th.Tensor:
+        """Per-member MSE of the mean prediction in normalised target units, on all members: ``(n_init_models,)``."""
+        return self.holdout_errors(obs, actions, next_obs, rewards).mean(-1)
+
+    def set_holdout_errors(self, data: OfflineData, indices: np.ndarray | None = None) -> None:
+        """
+        Measure :attr:`holdout_mse_by_dim` on ``data`` (``fit`` does it on its holdout split; this serves ensembles
+        saved before it was stored).
+
+        :param data: transitions the ensemble was not trained on, ideally
+        :param indices: the transitions to use (all when ``None``)
+        """
+        index = np.arange(data.n_transitions) if indices is None else np.asarray(indices)
+        self.holdout_mse_by_dim.copy_(self.holdout_errors(*self._tensors(data, index)))
+
+    def ensure_holdout_errors(self, data: OfflineData) -> None:
+        """Measure :attr:`holdout_mse_by_dim` on all of ``data`` (with a warning) if the ensemble was saved without it."""
+        if not bool(th.isfinite(self.holdout_mse_by_dim).all()):
+            warnings.warn("The dynamics ensemble has no holdout errors (saved before 0.2.0): measuring them on the dataset.")
+            self.set_holdout_errors(data)
+
+    @property
+    def epistemic_std(self) -> th.Tensor:
+        """
+        Per-dimension error scale of one elite's mean prediction, in normalised target units: ``(obs_dim + 1,)``.
+
+        The root of the elites' mean holdout MSE per dimension (NaN before :meth:`fit`). For a model whose mean is
+        exact this is the data's noise std, so it tells what the data cannot resolve: aleatoric noise plus the
+        models' epistemic error.
+        """
+        return self.holdout_mse_by_dim[self.elite_indices].mean(0).sqrt()
+
+    @th.no_grad()
+    def disagreement(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """
+        Disagreement of the elites: the variance across elites of the mean next-state prediction, each dimension
+        divided by the elites' holdout MSE of that dimension, averaged over dimensions.
+
+        About the in-support error's share of the variance on the data (below 1), it grows where the data say nothing.
+
+        :param obs: ``(batch, obs_dim)``
+        :param actions: ``(batch, action_dim)`` in the env's units
+        :return: ``(batch,)``
+        """
+        mean, _ = self.forward_normalized(obs, actions)
+        variance = mean[..., : self.obs_dim].var(dim=0, unbiased=False)
+        return (variance / self.epistemic_std[: self.obs_dim].square().clamp_min(1e-12)).mean(-1)
 
     def fit(
         self,
@@ -374,12 +479,14 @@ class DynamicsEnsemble(nn.Module):
         Each member gets its own shuffling of the training split; each keeps the weights of its best holdout epoch.
 
         :param data: the offline transitions
-        :param logger: SB3 logger receiving ``dynamics/holdout_mse`` and ``dynamics/train_nll`` every epoch
+        :param logger: SB3 logger receiving, under ``dynamics_pretrain/``, the holdout MSE and NLL (mean over members)
+            and the training NLL every epoch, then the elites and their holdout MSE and NLL
         :param progress_bar: show a progress bar over epochs
         :param seed: seed of the split and the shuffling
         :param verbose: print a line per epoch when > 0
         :return: ``epochs``, ``holdout_mse`` (per member), ``elite_indices``
         """
+        self.check_data_size(data)
         rng = np.random.default_rng(seed)
         self.set_normalizers(data)
         n = data.n_transitions
@@ -389,7 +496,10 @@ class DynamicsEnsemble(nn.Module):
         self.holdout_indices = np.sort(perm[:n_holdout])
         holdout = self._tensors(data, perm[:n_holdout])
         train_idx = perm[n_holdout:] if n_holdout < n else perm
-        train = self._tensors(data, train_idx)
+        train_obs, train_actions, train_next_obs, train_rewards = self._tensors(data, train_idx)
+        # normalised once: an epoch gathers two tensors per minibatch, and the loss starts at the first layer
+        train_inputs = (th.cat([train_obs, train_actions], dim=-1) - self.input_mean) / self.input_std
+        train_targets = self.normalize_target(train_obs, train_next_obs, train_rewards)
         n_train = len(train_idx)
 
         best_mse = self.holdout_losses(*holdout)
@@ -401,15 +511,16 @@ class DynamicsEnsemble(nn.Module):
         while self.max_epochs is None or epoch < self.max_epochs:
             # one independent permutation per member: (n_init_models, n_train)
             order = th.as_tensor(np.argsort(rng.random((self.n_init_models, n_train)), axis=1), device=self.device)
-            losses = []
+            step_losses: list[th.Tensor] = []
             for start in range(0, n_train, self.batch_size):
-                idx = order[:, start : start + self.batch_size]
-                obs, actions, next_obs, rewards = (t[idx] for t in train)
-                loss = self.nll_loss(obs, actions, next_obs, rewards, members="all")
+                idx = order[:, start : start + self.batch_size]  # (n_init_models, batch)
+                mean, logstd = self._forward(train_inputs[idx], None)
+                loss = self._nll(mean, logstd, train_targets[idx])
                 self.optimizer.zero_grad()
                 loss.backward()
                 self.optimizer.step()
-                losses.append(loss.item())
+                step_losses.append(loss.detach())  # on the device: one synchronisation per epoch
+            losses = [th.stack(step_losses).mean().item()]
             epoch += 1
             mse = self.holdout_losses(*holdout)
             # each member keeps the weights of its lowest holdout MSE so far; only a 1% improvement resets the
@@ -425,10 +536,7 @@ class DynamicsEnsemble(nn.Module):
             else:
                 epochs_since_update += 1
             if logger is not None:
-                logger.record("dynamics/holdout_mse", float(mse.mean()))
-                logger.record("dynamics/train_nll", float(np.mean(losses)) / self.n_init_models)
-                logger.record("dynamics/epoch", epoch)
-                logger.dump(step=epoch)
+                self._log_fit_epoch(logger, epoch, mse, float(np.mean(losses)) / self.n_init_models, holdout)
             if verbose > 0:
                 print(f"dynamics epoch {epoch}: holdout mse {mse.cpu().numpy().round(4)}")
             bar.update(1)
@@ -438,10 +546,44 @@ class DynamicsEnsemble(nn.Module):
         bar.close()
         self.load_state_dict(best_state)
         self.holdout_mse.copy_(best_mse)
+        self.holdout_mse_by_dim.copy_(self.holdout_errors(*holdout))
         self.elite_indices.copy_(th.argsort(best_mse)[: self.n_models])
         self.fitted.fill_(True)
         self.eval()
+        if logger is not None:
+            elites = self.elite_indices.cpu().tolist()
+            logger.record("dynamics_pretrain/epochs", epoch)
+            logger.record("dynamics_pretrain/elites", str(elites))
+            logger.record("dynamics_pretrain/elite_holdout_mse", float(best_mse[self.elite_indices].mean()))
+            logger.record("dynamics_pretrain/elite_holdout_nll", float(self._holdout_nll(*holdout)[self.elite_indices].mean()))
+            logger.dump(step=epoch + 1)
         return {"epochs": epoch, "holdout_mse": best_mse.cpu().numpy(), "elite_indices": self.elite_indices.cpu().numpy()}
+
+    @th.no_grad()
+    def _holdout_nll(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> th.Tensor:
+        """Per-member Gaussian NLL per transition, normalised target units, on all members: ``(n_init_models,)``."""
+        nll = th.zeros(self.n_init_models, device=self.device)
+        for start in range(0, len(rewards), 8192):
+            sl = slice(start, start + 8192)
+            mean, logstd = self.forward_normalized(obs[sl], actions[sl], "all")
+            target = self.normalize_target(obs[sl], next_obs[sl], rewards[sl])
+            nll -= self.normalized_log_prob(target, mean, logstd).sum(-1)
+        return nll / max(len(rewards), 1)
+
+    def _log_fit_epoch(
+        self, logger: Logger, epoch: int, mse: th.Tensor, train_nll: float, holdout: tuple[th.Tensor, ...]
+    ) -> None:
+        """One epoch of :meth:`fit` under ``dynamics_pretrain/`` (csv and tensorboard; the epochs' stdout is ``verbose``'s)."""
+        quiet = ("stdout", "log")
+        logger.record("dynamics_pretrain/epoch", epoch, exclude=quiet)
+        logger.record("dynamics_pretrain/holdout_mse", float(mse.mean()), exclude=quiet)
+        logger.record("dynamics_pretrain/best_member_holdout_mse", float(mse.min()), exclude=quiet)
+        logger.record("dynamics_pretrain/holdout_nll", float(self._holdout_nll(*holdout).mean()), exclude=quiet)
+        logger.record("dynamics_pretrain/train_nll", train_nll, exclude=quiet)
+        with warnings.catch_warnings():
+            # every value of the epoch is kept out of stdout, which SB3's stdout writer warns about
+            warnings.filterwarnings("ignore", message="Tried to write empty key-value dict")
+            logger.dump(step=epoch)
 
     def _keep_best(self, best_state: dict[str, th.Tensor], improved: th.Tensor) -> None:
         """Copy the improved members' current layer weights into ``best_state``."""
@@ -501,11 +643,23 @@ class DynamicsEnsemble(nn.Module):
         return (self.normalized_log_prob(target, mean, logstd) - th.log(self.target_std).sum()).cpu().numpy()
 
     # ------------------------------------------------------------------ save / load on its own
-    def save(self, path: str) -> None:
-        """Save the ensemble (weights, normalisers, elites and settings) to ``path`` with ``torch.save``."""
+    def save(self, path: str | os.PathLike) -> None:
+        """
+        Save the ensemble (weights, normalisers, elites and settings) to ``path`` with ``torch.save``, atomically:
+        written beside ``path`` and renamed, so a failed save leaves an existing file intact.
+
+        :param path: the file
+        """
+        bad = non_finite_tensors(self.named_parameters())
+        if bad:
+            raise NonFiniteError(f"Refusing to save a dynamics ensemble with NaN or infinite weights ({', '.join(bad)}).")
         kwargs = self._constructor_kwargs()
         kwargs["activation_fn"] = self.activation_fn.__name__
-        th.save({"kwargs": kwargs, "state_dict": self.state_dict()}, path)
+        with atomic_path(path, "the dynamics ensemble") as tmp:
+            try:
+                th.save({"kwargs": kwargs, "state_dict": self.state_dict()}, tmp)
+            except OSError as exc:
+                raise writable_error(path, exc, "the dynamics ensemble") from exc
 
     @classmethod
     def load(cls, path: str, device: th.device | str = "auto") -> DynamicsEnsemble:

@@ -68,18 +68,23 @@ def ensure_embedded_dataset(dataset_id: str) -> bool:
     """
     if dataset_id not in EMBEDDED_DATASETS.values():
         return False
-    target = get_dataset_path(dataset_id)
-    if target.joinpath("data").exists():
-        return True
     source = embedded_dataset_path(dataset_id)
-    if not source.joinpath("data", "metadata.json").is_file():
-        raise FileNotFoundError(
-            f"The embedded dataset {dataset_id!r} is missing from the package (looked in {source}); "
-            "reinstall sb3-modap or make it with `python -m sb3_modap.collect --recipe embedded`"
-        )
-    target.parent.mkdir(parents=True, exist_ok=True)
-    # Copy next to the target and rename, so that a concurrent process never sees a half-copied dataset.
-    staging = Path(tempfile.mkdtemp(prefix=f".{target.name}-", dir=target.parent))
+    try:
+        target = get_dataset_path(dataset_id)
+        if target.joinpath("data").exists():
+            return True
+        if not source.joinpath("data", "metadata.json").is_file():
+            raise FileNotFoundError(
+                f"The embedded dataset {dataset_id!r} is missing from the package (looked in {source}); "
+                "reinstall sb3-modap or make it with `python -m sb3_modap.collect --recipe embedded`"
+            )
+        target.parent.mkdir(parents=True, exist_ok=True)
+        # Copy next to the target and rename, so that a concurrent process never sees a half-copied dataset.
+        staging = Path(tempfile.mkdtemp(prefix=f".{target.name}-", dir=target.parent))
+    except FileNotFoundError:
+        raise
+    except OSError as exc:
+        raise _not_installable(dataset_id, source, exc) from exc
     try:
         shutil.copytree(source, staging / target.name, copy_function=shutil.copyfile)
         try:
@@ -87,6 +92,19 @@ def ensure_embedded_dataset(dataset_id: str) -> bool:
         except OSError:
             if not target.joinpath("data").exists():
                 raise
+    except OSError as exc:
+        raise _not_installable(dataset_id, source, exc) from exc
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return True
+
+
+def _not_installable(dataset_id: str, source: Path, exc: OSError) -> Exception:
+    from sb3_modap.common.data import DatasetError
+
+    store = os.environ.get("MINARI_DATASETS_PATH", os.path.join("~", ".minari", "datasets"))
+    return DatasetError(
+        f"Could not install the embedded dataset {dataset_id!r} into the Minari store {store} "
+        f"({exc.strerror or exc}). Point MINARI_DATASETS_PATH at a writable folder "
+        f"(e.g. `export MINARI_DATASETS_PATH=$HOME/minari-datasets`), or copy {source} there yourself."
+    )

@@ -2,16 +2,24 @@
 
 from __future__ import annotations
 
+import base64
 import io
+import json
+import operator
 import pathlib
+import pickletools
+import random
 import time
 import warnings
+import zipfile
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any, TypeVar
 
+import cloudpickle
 import gymnasium as gym
 import minari
+import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common import utils
@@ -32,7 +40,9 @@ from sb3_modap.common.data import (
     make_env_from_dataset,
     resolve_dataset,
 )
+from sb3_modap.common.divergence import NonFiniteError, NonFiniteMonitor, non_finite_tensors
 from sb3_modap.common.env_ids import env_id_of, env_spec_of
+from sb3_modap.common.save_util import atomic_path
 
 SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
 
@@ -94,6 +104,29 @@ def check_offline_env(env: GymEnv | str | None) -> None:
         )
 
 
+def _warn_if_no_cuda(device: th.device | str) -> None:
+    """SB3 quietly falls back to the CPU when CUDA is asked for and missing: say so."""
+    asked = device.type if isinstance(device, th.device) else str(device).split(":")[0]
+    if asked == "cuda" and not th.cuda.is_available():
+        warnings.warn(f"device={str(device)!r} was requested but no CUDA GPU is available: running on the CPU.")
+
+
+def _pickled_globals(payload: bytes) -> list[str]:
+    """The ``module.name`` globals a pickle refers to, in order (to name a class that cannot be imported)."""
+    found, strings = [], []
+    try:
+        for opcode, arg, _ in pickletools.genops(payload):
+            if opcode.name in ("SHORT_BINUNICODE", "BINUNICODE", "UNICODE", "BINUNICODE8"):
+                strings.append(str(arg))
+            elif opcode.name == "STACK_GLOBAL" and len(strings) >= 2:
+                found.append(f"{strings[-2]}.{strings[-1]}")
+            elif opcode.name == "GLOBAL":
+                found.append(str(arg).replace(" ", "."))
+    except Exception:  # a damaged pickle only means no names
+        pass
+    return [name for name in found if not name.startswith(("copyreg.", "builtins.", "cloudpickle.", "_codecs."))]
+
+
 class OfflineAlgorithm(OffPolicyAlgorithm):
     """
     Base class of the offline algorithms: trains on a Minari dataset, counting policy gradient steps.
@@ -138,6 +171,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         load_dataset: bool = True,
         supported_action_spaces: tuple[type[spaces.Space], ...] = (spaces.Box,),
     ):
+        _warn_if_no_cuda(device)
         minari_dataset = None
         if load_dataset:
             check_offline_env(env)
@@ -150,7 +184,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
                         "minari.MinariDataset); `python -m sb3_modap.collect` makes one from any Gymnasium env."
                     )
                 dataset = default
-            minari_dataset = resolve_dataset(dataset)
+            minari_dataset = resolve_dataset(dataset, env_id=env_id_of(env))
             if env is None:
                 env = make_env_from_dataset(minari_dataset)
         super().__init__(
@@ -180,6 +214,10 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self.ref_scores: tuple[float | None, float | None] = (None, None)
         self._iteration = 0
         self._iteration_start_step: int | None = None
+        # first non-finite loss, flagged on the device by train() and read back at the checks (_check_finite)
+        self._non_finite = NonFiniteMonitor()
+        # the random generators' states, set while saving and after loading (see save)
+        self._rng_state: dict[str, Any] | None = None
         if minari_dataset is not None:
             self.set_dataset(minari_dataset)
 
@@ -195,7 +233,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
 
         :param dataset: a Minari dataset id or ``minari.MinariDataset``
         """
-        minari_dataset = resolve_dataset(dataset)
+        minari_dataset = resolve_dataset(dataset, env_id=self.env_id)
         assert self.observation_space is not None and self.action_space is not None
         self.offline_data = load_offline_data(minari_dataset, self.observation_space, self.action_space)
         data_env_id = self.offline_data.metadata.get("env_id")
@@ -264,23 +302,86 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         callback.on_training_start(locals(), globals())
         self._learn_start_time, self._learn_start_updates = time.time(), self._n_updates
         while self.num_timesteps < total_timesteps:
-            in_iteration = self._iteration_start_step is not None
-            if in_iteration and self.num_timesteps - self._iteration_start_step >= self.iteration_length:  # type: ignore[operator]
-                self._on_iteration_end()
-                self._iteration_start_step = None
-            if self._iteration_start_step is None:
-                self._iteration += 1
-                self._iteration_start_step = self.num_timesteps
-                self._on_iteration_start()
-            self.train(gradient_steps=1, batch_size=self.batch_size)
-            self.num_timesteps += 1
-            callback.update_locals(locals())
-            if not callback.on_step():
-                break
-            if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval == 0:
-                self._dump_logs()
+            try:
+                in_iteration = self._iteration_start_step is not None
+                if in_iteration and self.num_timesteps - self._iteration_start_step >= self.iteration_length:  # type: ignore[operator]
+                    # the policy is checked before the model update uses it, the models after
+                    self._check_finite()
+                    self._on_iteration_end()
+                    self._check_finite()
+                    self._iteration_start_step = None
+                if self._iteration_start_step is None:
+                    self._iteration += 1
+                    self._iteration_start_step = self.num_timesteps
+                    self._on_iteration_start()
+                # learning-rate schedules read the progress (SB3 updates it after each env step)
+                self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
+                self.train(gradient_steps=1, batch_size=self.batch_size)
+                self.num_timesteps += 1
+                callback.update_locals(locals())
+                if not callback.on_step():
+                    break
+                if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval == 0:
+                    self._dump_logs()
+            except NonFiniteError:
+                raise
+            except Exception as exc:
+                # non-finite weights make torch fail far from the cause ("Expected parameter loc ..."): name the cause
+                self._check_finite(cause=exc)
+                raise
+        self._check_finite()
         callback.on_training_end()
         return self
+
+    # ------------------------------------------------------------------ divergence
+    def _watch_losses(self, **losses: th.Tensor) -> None:
+        """
+        Flag non-finite losses of this gradient step on the device (no host synchronisation); ``train`` calls it.
+
+        :param losses: the losses by their logged name (``critic_loss=...``)
+        """
+        self._non_finite.watch(self._n_updates, **losses)
+
+    def _named_weights(self) -> Iterator[tuple[str, th.Tensor]]:
+        """The trained parameters and tensors that ``save`` writes (modules' parameters and torch variables)."""
+        state_dicts, variables = self._get_torch_save_params()
+        for name in state_dicts:
+            module = operator.attrgetter(name)(self)
+            if isinstance(module, th.nn.Module):
+                for param_name, param in module.named_parameters():
+                    yield f"{name}.{param_name}", param
+        for name in variables:
+            value = operator.attrgetter(name)(self)
+            if isinstance(value, th.Tensor):
+                yield name, value
+
+    def _divergence_advice(self) -> str:
+        lr = self.learning_rate if isinstance(self.learning_rate, float | int) else "a schedule"
+        return (
+            f"Try a lower learning_rate (now {lr}), a smaller gamma or batch size, or check the dataset's reward and "
+            "observation scales; resume from the last checkpoint saved before this step."
+        )
+
+    def _check_finite(self, cause: BaseException | None = None) -> None:
+        """
+        Raise :class:`NonFiniteError` if a watched loss or a weight is not finite (one host synchronisation).
+
+        :param cause: the error that made the loop check (chained to the report; nothing is raised without divergence)
+        """
+        first = self._non_finite.first_non_finite()
+        if first is not None:
+            name, step = first  # kept: a diverged model stays refused (by save too)
+            raise NonFiniteError(
+                f"Training diverged: train/{name} was NaN or infinite at gradient step {step} "
+                f"(num_timesteps={self.num_timesteps}). {self._divergence_advice()}"
+            ) from cause
+        bad = non_finite_tensors(self._named_weights())
+        if bad:
+            shown = ", ".join(bad[:3]) + (f" and {len(bad) - 3} more" if len(bad) > 3 else "")
+            raise NonFiniteError(
+                f"Training diverged: the weights {shown} hold NaN or infinite values after gradient step "
+                f"{self._n_updates} (num_timesteps={self.num_timesteps}). {self._divergence_advice()}"
+            ) from cause
 
     def _setup_learn(
         self,
@@ -301,6 +402,9 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             self._iteration_start_step = None
         else:
             total_timesteps += self.num_timesteps
+            # a continued run after load(): the random streams go on from where save() left them
+            _set_rng_state(getattr(self, "_rng_state", None))
+        self._rng_state = None
         self._total_timesteps = total_timesteps
         self._num_timesteps_at_start = self.num_timesteps
         if not self._custom_logger:
@@ -313,8 +417,24 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             callback.init_callback(self)
         return total_timesteps, callback
 
+    def record_on_device(self, key: str, value: th.Tensor) -> None:
+        """
+        Log a tensor's value at the next log dump, keeping it on the device until then (no host synchronisation
+        per gradient step on a GPU).
+
+        :param key: the logger key
+        :param value: a scalar tensor (the latest one per key is logged)
+        """
+        if not hasattr(self, "_device_records"):
+            self._device_records: dict[str, th.Tensor] = {}
+        self._device_records[key] = value.detach()
+
     def _dump_logs(self) -> None:
         """Write the logs, with the throughput over gradient steps (offline: no episode statistics)."""
+        self._check_finite()
+        for key, value in getattr(self, "_device_records", {}).items():
+            self.logger.record(key, value.item())
+        self._device_records = {}
         elapsed = max(time.time() - self._learn_start_time, 1e-8)
         self.logger.record("time/iterations", self._iteration)
         self.logger.record("time/updates_per_second", int((self._n_updates - self._learn_start_updates) / elapsed))
@@ -323,6 +443,38 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self.logger.dump(step=self.num_timesteps)
 
     # ------------------------------------------------------------------ save / load
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Any = None,
+        include: Any = None,
+    ) -> None:
+        """
+        Save the model to a zip file (SB3's ``save``), atomically: written beside ``path`` and then renamed, so a
+        failed save leaves an existing file intact. A model with non-finite weights is never saved. The random
+        generators' states are saved too, so that ``load`` then ``learn(reset_num_timesteps=False)`` continues
+        the run exactly (with :meth:`save_replay_buffer` for the buffered data).
+
+        :param path: the file (``.zip`` is appended when it has no suffix, as SB3 does) or a file object
+        :param exclude: names of attributes not to save, in addition to the default ones
+        :param include: names of attributes to save even though they are excluded by default
+        """
+        try:
+            self._check_finite()
+        except NonFiniteError as exc:
+            raise NonFiniteError(f"Refusing to save a model that diverged: {exc}") from None
+        self._rng_state = _get_rng_state()
+        try:
+            if isinstance(path, io.BufferedIOBase):
+                super().save(path, exclude, include)
+                return
+            target = pathlib.Path(path)
+            target = target if target.suffix else target.with_name(target.name + ".zip")
+            with atomic_path(target, f"the {type(self).__name__} model") as tmp:
+                super().save(tmp, exclude, include)
+        finally:
+            self._rng_state = None
+
     @classmethod
     def load(  # type: ignore[override]
         cls: type[SelfOfflineAlgorithm],
@@ -348,13 +500,22 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         :return: the model
         """
         dataset = kwargs.pop("dataset", None)
+        if isinstance(path, str | pathlib.Path):
+            path = _existing_zip(path)
+            cls._check_saved_zip(path, custom_objects)
         try:
             model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         except FileNotFoundError:
             raise
         except Exception as exc:
+            if isinstance(exc, ValueError) and "spaces do not match" in str(exc):
+                raise ValueError(
+                    f"The env given to {cls.__name__}.load() does not fit the model saved in {str(path)!r}: {exc}. "
+                    "Pass the env the model was trained on (or none: prediction works without it)."
+                ) from exc
             raise ValueError(
-                f"Could not load a {cls.__name__} model from {path!r}: {exc}. Is it a zip written by {cls.__name__}.save()?"
+                f"Could not load a {cls.__name__} model from {str(path)!r}: {exc}. "
+                f"Is it a zip written by {cls.__name__}.save()?"
             ) from exc
         if isinstance(dataset, minari.MinariDataset):
             model.set_dataset(dataset)
@@ -364,5 +525,163 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             model._on_dataset_change()
         return model
 
+    @classmethod
+    def _check_saved_zip(cls, path: pathlib.Path, custom_objects: dict[str, Any] | None) -> None:
+        """
+        Refuse, with the real cause, a zip that SB3's ``load`` would fail on with a misleading message: not a zip, an
+        incomplete one, another algorithm's model, or an object whose class cannot be imported here.
+
+        :param path: the zip file
+        :param custom_objects: the objects replacing saved ones (not checked)
+        """
+        if not zipfile.is_zipfile(path):
+            raise ValueError(f"{str(path)!r} is not a zip file: it is not a model written by {cls.__name__}.save().")
+        with zipfile.ZipFile(path) as archive:
+            names = archive.namelist()
+            if "data" not in names:
+                raise ValueError(f"{str(path)!r} is a zip without the 'data' entry of SB3 models: not a saved model.")
+            data = json.loads(archive.read("data"))
+        if "dataset_id" not in data:  # every OfflineAlgorithm saves it
+            raise ValueError(
+                f"{str(path)!r} holds {_saved_algorithm(data)}, not a {cls.__name__} model: load it with that class."
+            )
+        if "policy.pth" not in names:
+            raise ValueError(
+                f"{str(path)!r} has no policy.pth (its entries: {', '.join(names)}): the zip is incomplete (an interrupted "
+                "copy?). Use another copy or checkpoint."
+            )
+        replaced = set(custom_objects or {})
+        for key, item in data.items():
+            # lr_schedule is rebuilt from learning_rate; every other object changes the model when it is lost
+            if key in replaced or key == "lr_schedule" or not isinstance(item, dict) or ":serialized:" not in item:
+                continue
+            payload = base64.b64decode(item[":serialized:"].encode())
+            try:
+                cloudpickle.loads(payload)
+            except (ImportError, AttributeError) as exc:
+                classes = _pickled_globals(payload)
+                what = f"an instance of {classes[0]}" if classes else "an object"
+                raise ValueError(
+                    f"Cannot load {str(path)!r}: its saved {key!r} is {what}, which cannot be imported here "
+                    f"({type(exc).__name__}: {exc}). Make its module importable, or replace it: "
+                    f"{cls.__name__}.load(path, custom_objects={{{key!r}: ...}})."
+                ) from exc
+            except Exception:  # SB3 warns about these and keeps the default
+                continue
+
+    # ------------------------------------------------------------------ the buffer a resumed run needs
+    def _resume_buffer(self) -> Any:
+        """The buffer a resumed run needs (``None``: none yet); what ``replay_buffer`` returns."""
+        return None
+
+    def _replay_buffer_state(self) -> dict[str, Any] | None:
+        """What :meth:`save_replay_buffer` writes: CPU tensors and plain values (``None``: nothing to save yet)."""
+        return None
+
+    def _set_replay_buffer_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`_replay_buffer_state` returned."""
+        raise NotImplementedError
+
+    @property  # type: ignore[override]
+    def replay_buffer(self) -> Any:
+        """The buffer :meth:`save_replay_buffer` saves (SB3's ``CheckpointCallback`` saves it when not ``None``)."""
+        return self._resume_buffer()
+
+    @replay_buffer.setter
+    def replay_buffer(self, value: Any) -> None:
+        # OffPolicyAlgorithm.__init__ sets it to None: offline algorithms have their own buffers
+        if value is not None:
+            raise AttributeError(f"{type(self).__name__} has no replay buffer to set: use load_replay_buffer()")
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """
+        Save the buffered training data a resumed run needs (SB3's name; for MoDAP the model-rollout segments),
+        atomically; ``CheckpointCallback(save_replay_buffer=True)`` and the zoo's ``--save-replay-buffer`` call it.
+
+        :param path: the file (``.pkl`` is appended when it has no suffix, as SB3 does) or a file object
+        """
+        state = self._replay_buffer_state()
+        if state is None:
+            raise ValueError(f"{type(self).__name__} has no buffered data to save yet: call learn() first.")
+        state = {"format": f"{type(self).__name__} replay buffer", **state}
+        if isinstance(path, io.BufferedIOBase):
+            th.save(state, path)  # type: ignore[arg-type]
+            return
+        target = pathlib.Path(path)
+        target = target if target.suffix else target.with_name(target.name + ".pkl")
+        with atomic_path(target, "the replay buffer") as tmp:
+            th.save(state, tmp)
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """
+        Load data written by :meth:`save_replay_buffer`, for ``learn(reset_num_timesteps=False)``.
+
+        :param path: the file
+        :param truncate_last_traj: unused (SB3's argument for online episodes)
+        """
+        source: Any = path
+        if isinstance(path, str | pathlib.Path):
+            source = pathlib.Path(path)
+            if not source.exists() and not source.suffix and source.with_name(source.name + ".pkl").exists():
+                source = source.with_name(source.name + ".pkl")
+            if not source.exists():
+                raise FileNotFoundError(f"No replay buffer at {str(path)!r}")
+        try:
+            state = th.load(source, map_location="cpu", weights_only=True)
+        except Exception as exc:
+            raise ValueError(
+                f"{str(path)!r} is not a buffer written by {type(self).__name__}.save_replay_buffer(): {exc}"
+            ) from exc
+        expected = f"{type(self).__name__} replay buffer"
+        if not isinstance(state, dict) or state.get("format") != expected:
+            found = state.get("format") if isinstance(state, dict) else type(state).__name__
+            raise ValueError(f"{str(path)!r} is not a {expected} (found {found!r}).")
+        self._set_replay_buffer_state(state)
+
+    def set_parameters(self, load_path_or_dict: Any, exact_match: bool = True, device: th.device | str = "auto") -> None:
+        """SB3's ``set_parameters``; new weights clear the divergence flags of the old ones."""
+        super().set_parameters(load_path_or_dict, exact_match, device)
+        self._non_finite.reset()
+
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "offline_data"]
+        return [*super()._excluded_save_params(), "offline_data", "_non_finite", "_device_records"]
+
+
+def _get_rng_state() -> dict[str, Any]:
+    """The global random generators' states (Python, numpy, torch and CUDA), as ``set_random_seed`` seeds them."""
+    state: dict[str, Any] = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": th.get_rng_state()}
+    if th.cuda.is_available() and th.cuda.is_initialized():
+        state["cuda"] = th.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict[str, Any] | None) -> None:
+    if not state:
+        return
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    th.set_rng_state(state["torch"])
+    if "cuda" in state and th.cuda.is_available() and len(state["cuda"]) == th.cuda.device_count():
+        th.cuda.set_rng_state_all(state["cuda"])
+
+
+def _existing_zip(path: str | pathlib.Path) -> pathlib.Path:
+    """The saved model's path: ``path``, else ``path.zip`` (SB3's rule), else ``FileNotFoundError`` naming ``path``."""
+    given = pathlib.Path(path)
+    if given.is_file():
+        return given
+    with_suffix = given.with_name(given.name + ".zip")
+    if not given.suffix and with_suffix.is_file():
+        return with_suffix
+    tried = f" (nor {with_suffix})" if not given.suffix else ""
+    raise FileNotFoundError(f"No saved model at {str(given)!r}{tried}")
+
+
+def _saved_algorithm(data: dict[str, Any]) -> str:
+    """A phrase naming the algorithm that most likely wrote a zip's ``data``: ``"a SAC model (policy SACPolicy)"``."""
+    from sb3_modap.common.collection.sb3_models import _algorithm_classes, _rank_algorithms, _saved_policy_class
+
+    policy_class = _saved_policy_class(data)
+    policy = f" (policy {policy_class.__name__})" if isinstance(policy_class, type) else ""
+    ranked = _rank_algorithms(_algorithm_classes(), data)
+    return f"a {ranked[0].__name__} model{policy}" if ranked else f"another algorithm's model{policy}"

@@ -45,7 +45,8 @@ def model_rollout(
     :param generator: torch generator for reproducible sampling
     :param chunk_size: starts rolled out together (``None``: 4096 on CPU, where large activations are slower than
         chunks that stay in cache, all at once on GPU)
-    :return: the segments and statistics (``reward_mean``, ``termination_rate``, ``uncertainty_mean``)
+    :return: the segments and statistics (``reward_mean``, ``termination_rate``, ``data_reward_mean``, ``reward_gap``,
+        ``uncertainty_mean``)
     """
     n = len(start.previous_actions)
     if chunk_size is None:
@@ -63,7 +64,10 @@ def model_rollout(
     stats = {
         "reward_mean": float((segments.rewards * segments.masks).sum() / valid),
         "termination_rate": float(segments.terminations.sum() / valid),
+        # the data's mean reward beside the rollouts': a large gap means the policy found what the models get wrong
+        "data_reward_mean": float(dynamics.data_reward_mean),
     }
+    stats["reward_gap"] = stats["reward_mean"] - stats["data_reward_mean"]
     if uncertainty_penalty > 0:
         stats["uncertainty_mean"] = float(th.cat(uncertainties).mean())
     return segments, stats

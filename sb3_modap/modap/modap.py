@@ -15,11 +15,13 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update
 
 from sb3_modap.common.buffers import OfflineSegmentBuffer, SegmentBuffer, concat_segments, masked_mean
-from sb3_modap.common.checks import as_float, as_int
+from sb3_modap.common.checks import check_numbers
+from sb3_modap.common.diagnostics import real_value_check, rollout_disagreement
 from sb3_modap.common.diversity import DiversityRegularizer, MutualInformationRegularizer, make_diversity_regularizer
 from sb3_modap.common.dynamics import DynamicsEnsemble
 from sb3_modap.common.offline_algorithm import OfflineAlgorithm
 from sb3_modap.common.rollout import model_rollout
+from sb3_modap.common.sac import entropy_coefficient_step, make_entropy_coefficient
 from sb3_modap.common.termination import TerminationFn, get_termination_fn
 from sb3_modap.common.type_aliases import SegmentSamples
 from sb3_modap.modap.policies import MlpGruPolicy, RecurrentActor, RecurrentCritic
@@ -36,15 +38,16 @@ _REAL_ARGUMENTS = dict(
 )  # fmt: skip
 
 
+_NOT_DYNAMICS_KWARGS = {"n_models", "n_init_models", "obs_dim", "action_dim", "device"}
+
+
 def _check_arguments(arguments: dict[str, Any]) -> dict[str, Any]:
     """The numeric constructor arguments, checked (integral floats become ints); raises ``ValueError`` naming the bad one."""
-    checked: dict[str, Any] = {name: as_int(name, arguments[name], low) for name, low in _INT_ARGUMENTS.items()}
-    checked.update({name: as_float(name, arguments[name], *interval) for name, interval in _REAL_ARGUMENTS.items()})
+    checked = check_numbers(arguments, _INT_ARGUMENTS, _REAL_ARGUMENTS)
     if checked["n_models"] > checked["n_init_models"]:
         raise ValueError(f"Need n_models <= n_init_models, got {checked['n_models']} and {checked['n_init_models']}")
-    for key in ("n_models", "n_init_models", "obs_dim", "action_dim", "device"):
-        if key in (arguments["dynamics_kwargs"] or {}):
-            raise ValueError(f"Pass {key!r} to MoDAP itself, not in dynamics_kwargs")
+    for key in sorted(set(arguments["dynamics_kwargs"] or {}) & _NOT_DYNAMICS_KWARGS):
+        raise ValueError(f"Pass {key!r} to MoDAP itself, not in dynamics_kwargs")
     return checked
 
 
@@ -137,8 +140,8 @@ class MoDAP(OfflineAlgorithm):
         real_ratio: float = 0.05,
         hidden_refresh_freq: int = 4,
         diversity_regularizer: str | DiversityRegularizer | None = "mi",
-        diversity_coef: float = 1.0,
-        diversity_batch_size: int = 1000,
+        diversity_coef: float = 1.5,
+        diversity_batch_size: int = 128,
         model_update_steps: int = 50,
         dynamics_batch_size: int = 256,
         uncertainty_penalty: float = 0.0,
@@ -162,8 +165,6 @@ class MoDAP(OfflineAlgorithm):
         )  # fmt: skip
         self.ent_coef, self.target_entropy = ent_coef, target_entropy
         self.target_update_interval = args["target_update_interval"]
-        self.log_ent_coef: th.Tensor | None = None
-        self.ent_coef_optimizer: th.optim.Adam | None = None
         self.n_models, self.n_init_models = args["n_models"], args["n_init_models"]
         self.rollout_length, self.rollout_batch_size, self.rollout_freq = (
             args["rollout_length"], args["rollout_batch_size"], args["rollout_freq"]
@@ -195,21 +196,13 @@ class MoDAP(OfflineAlgorithm):
             self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs
         ).to(self.device)
         self._create_aliases()
-        if self.target_entropy == "auto":
-            self.target_entropy = -float(np.prod(self.action_space.shape or ()))
-        else:
-            self.target_entropy = float(self.target_entropy)
-        if isinstance(self.ent_coef, str) and self.ent_coef.startswith("auto"):
-            init_value = float(self.ent_coef.split("_")[1]) if "_" in self.ent_coef else 1.0
-            if init_value <= 0.0:
-                raise ValueError("The initial value of ent_coef must be greater than 0")
-            self.log_ent_coef = th.log(th.ones(1, device=self.device) * init_value).requires_grad_(True)
-            self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1))
-        else:
-            self.ent_coef_tensor = th.tensor(float(self.ent_coef), device=self.device)
+        self.target_entropy, self.log_ent_coef, self.ent_coef_optimizer, self.ent_coef_tensor = make_entropy_coefficient(
+            self.ent_coef, self.target_entropy, self.action_space, self.device, self.lr_schedule(1)
+        )
         self._setup_dynamics()
         self._real_buffer: OfflineSegmentBuffer | None = None
-        self.model_buffer: SegmentBuffer | None = None
+        self._returns_to_go: th.Tensor | None = None
+        self.model_buffer: SegmentBuffer | None = None  # model-rollout segments
         self._termination: TerminationFn = get_termination_fn(self.env_spec or self.env_id, self.termination_fn)
 
     def _setup_dynamics(self) -> None:
@@ -217,9 +210,8 @@ class MoDAP(OfflineAlgorithm):
         obs_dim, action_dim = int(np.prod(self.observation_space.shape or ())), int(np.prod(self.action_space.shape or ()))
         pretrained = getattr(self, "_pretrained_dynamics", None)
         if pretrained is None:
-            self.dynamics = DynamicsEnsemble(
-                obs_dim, action_dim, self.n_init_models, self.n_models, device=self.device, **self.dynamics_kwargs
-            )
+            kwargs = dict(n_init_models=self.n_init_models, n_models=self.n_models, device=self.device)
+            self.dynamics = DynamicsEnsemble(obs_dim, action_dim, **kwargs, **self.dynamics_kwargs)  # type: ignore[arg-type]
             return
         # a copy: model updates must not change the caller's ensemble (the paper reuses one across seeds)
         self.dynamics, self._pretrained_dynamics = pretrained.copy_for(obs_dim, action_dim, self.device), None
@@ -239,7 +231,7 @@ class MoDAP(OfflineAlgorithm):
 
     # ------------------------------------------------------------------ data
     def _on_dataset_change(self) -> None:
-        self._real_buffer = None
+        self._real_buffer, self._returns_to_go = None, None
 
     @property
     def real_buffer(self) -> OfflineSegmentBuffer:
@@ -249,22 +241,12 @@ class MoDAP(OfflineAlgorithm):
             self._real_buffer = OfflineSegmentBuffer(
                 self._require_offline_data(), self.rollout_length, self.action_space, self.policy.gru_hidden_size, self.device
             )
-            self._real_buffer.refresh_hidden(self.actor.encoder, self.critic.encoder)
+            saved, self._saved_hidden_encoders = getattr(self, "_saved_hidden_encoders", None), None
+            self._real_buffer.refresh_hidden(self.actor.encoder, self.critic.encoder, saved)
         assert self._real_buffer is not None
         return self._real_buffer
 
     # ------------------------------------------------------------------ training
-    def _ent_coef(self, log_prob: th.Tensor, mask: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
-        if self.ent_coef_optimizer is None or self.log_ent_coef is None:
-            return self.ent_coef_tensor, None
-        ent_coef = th.exp(self.log_ent_coef.detach())
-        assert isinstance(self.target_entropy, float)
-        loss = -(self.log_ent_coef * masked_mean((log_prob + self.target_entropy).detach(), mask))
-        self.ent_coef_optimizer.zero_grad()
-        loss.backward()
-        self.ent_coef_optimizer.step()
-        return ent_coef, loss.detach()
-
     def _sample_batch(self, batch_size: int) -> SegmentSamples:
         """A SAC minibatch: ``real_ratio`` of real segments, the rest from the model buffer (all real while it is empty)."""
         real_buffer = self.real_buffer
@@ -284,13 +266,11 @@ class MoDAP(OfflineAlgorithm):
         :param batch_size: segments per minibatch
         """
         self.policy.set_training_mode(True)
-        optimizers: list[th.optim.Optimizer] = [self.actor.optimizer, self.critic.optimizer]
-        if self.ent_coef_optimizer is not None:
-            optimizers.append(self.ent_coef_optimizer)
-        self._update_learning_rate(optimizers)
-        # with terminations a return can stop anywhere between 0 and the infinite-horizon bounds
-        q_low = min(float(self.dynamics.reward_low), 0.0) / (1.0 - self.gamma)
-        q_high = max(float(self.dynamics.reward_high), 0.0) / (1.0 - self.gamma)
+        optimizers = [self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer]
+        self._update_learning_rate([optimizer for optimizer in optimizers if optimizer is not None])
+        # with terminations a return can stop anywhere between 0 and the infinite-horizon bounds (tensors: no sync)
+        q_low = self.dynamics.reward_low.clamp(max=0.0) / (1.0 - self.gamma)
+        q_high = self.dynamics.reward_high.clamp(min=0.0) / (1.0 - self.gamma)
         stats: dict[str, list[th.Tensor]] = {"actor_loss": [], "critic_loss": [], "ent_coef": [], "ent_coef_loss": []}
         for _ in range(gradient_steps):
             batch = self._sample_batch(batch_size)
@@ -300,16 +280,20 @@ class MoDAP(OfflineAlgorithm):
             critic_latent = self.critic.encoder(batch.observations, previous, batch.critic_hidden)
             obs, next_obs, mask = batch.observations[:, :-1], batch.observations[:, 1:], batch.masks
 
-            actions_pi, log_prob = self.actor.action_log_prob(obs, actor_latent[:, :-1])  # (B, k, A), (B, k)
-            ent_coef, ent_coef_loss = self._ent_coef(log_prob, mask)
+            # one actor pass over s_0 .. s_k: the first k for the losses, the last k (detached) for the targets
+            all_actions, all_log_prob = self.actor.action_log_prob(batch.observations, actor_latent)  # (B, k + 1, A)
+            actions_pi, log_prob = all_actions[:, :-1], all_log_prob[:, :-1]
+            ent_coef, ent_coef_loss = entropy_coefficient_step(
+                self.log_ent_coef, self.ent_coef_optimizer, self.ent_coef_tensor, log_prob, float(self.target_entropy), mask
+            )
 
             with th.no_grad():
-                next_actions, next_log_prob = self.actor.action_log_prob(next_obs, actor_latent[:, 1:])
+                next_actions, next_log_prob = all_actions[:, 1:].detach(), all_log_prob[:, 1:].detach()
                 target_latent = self.critic_target.encoder(batch.observations, previous, batch.critic_hidden)[:, 1:]
                 next_q = self.critic_target(next_obs, target_latent, next_actions).min(dim=0).values
                 next_q = next_q - ent_coef * next_log_prob
                 target_q = batch.rewards + (1.0 - batch.terminations) * self.gamma * next_q
-                target_q = target_q.clamp(q_low, q_high)
+                target_q = th.minimum(th.maximum(target_q, q_low), q_high)
 
             current_q = self.critic(obs, critic_latent[:, :-1], batch.actions)  # (n_critics, B, k)
             critic_loss = 0.5 * sum(masked_mean((q - target_q) ** 2, mask) for q in current_q)
@@ -321,13 +305,16 @@ class MoDAP(OfflineAlgorithm):
             q_pi = self.critic(obs, critic_latent[:, :-1].detach(), actions_pi).min(dim=0).values
             actor_loss = masked_mean(ent_coef * log_prob - q_pi, mask)
             self.actor.optimizer.zero_grad()
-            actor_loss.backward()
+            # gradients of the actor's parameters only: the critics' weight gradients would be thrown away
+            actor_params = [p for group in self.actor.optimizer.param_groups for p in group["params"]]
+            for param, grad in zip(actor_params, th.autograd.grad(actor_loss, actor_params)):
+                param.grad = grad
             self.actor.optimizer.step()
 
             self._n_updates += 1
+            self._watch_losses(actor_loss=actor_loss, critic_loss=critic_loss)  # on the device: no synchronisation
             if self._n_updates % self.target_update_interval == 0:
                 polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-            # kept on the device: one host synchronisation per call, not per step
             for name, value in (("actor_loss", actor_loss), ("critic_loss", critic_loss), ("ent_coef", ent_coef)):
                 stats[name].append(value.detach())
             if ent_coef_loss is not None:
@@ -335,7 +322,7 @@ class MoDAP(OfflineAlgorithm):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for name, values in stats.items():
             if values:
-                self.logger.record(f"train/{name}", th.stack(values).mean().item())
+                self.record_on_device(f"train/{name}", th.stack(values).mean())
 
     def _generate_rollouts(self) -> None:
         """One iteration's model rollouts into the segment buffer."""
@@ -344,18 +331,18 @@ class MoDAP(OfflineAlgorithm):
             dims = (self.dynamics.obs_dim, self.dynamics.action_dim, self.policy.gru_hidden_size)
             self.model_buffer = SegmentBuffer(capacity, self.rollout_length, *dims, self.device)
         self.policy.set_training_mode(False)
+        starts = self.real_buffer.sample(self.rollout_batch_size)
         segments, stats = model_rollout(
-            self.policy,
-            self.dynamics,
-            self.real_buffer.sample(self.rollout_batch_size),
-            self.rollout_length,
-            self._termination,
-            obs_clip_margin=self.obs_clip_margin,
-            uncertainty_penalty=self.uncertainty_penalty,
-        )
+            self.policy, self.dynamics, starts, self.rollout_length, self._termination, self.obs_clip_margin,
+            self.uncertainty_penalty,
+        )  # fmt: skip
         self.model_buffer.add(segments)
         for name, value in stats.items():
             self.logger.record(f"rollout/{name}", value)
+        if self._returns_to_go is None:
+            self._returns_to_go = self.real_buffer.returns_to_go(self.gamma)
+        for name, value in real_value_check(self.critic, self.real_buffer, self._returns_to_go).items():
+            self.logger.record(f"train/{name}", value)
 
     def _mle_loss(self) -> th.Tensor:
         """The elites' Gaussian NLL on a minibatch of real transitions (summed over elites)."""
@@ -374,25 +361,26 @@ class MoDAP(OfflineAlgorithm):
         # frozen models (MAPLE-style): one no-grad evaluation of the MI objective, for comparison with MoDAP runs
         probe = MutualInformationRegularizer(self.rollout_length, obs_clip_margin=self.obs_clip_margin)
         scorer = probe if regularizer is None or frozen else regularizer
-        mle_losses, stats_list = [], []
+        stats_list: list[dict[str, Any]] = []
         self.dynamics.train(not frozen)
         for _ in range(1 if frozen else self.model_update_steps):
             with th.set_grad_enabled(not frozen):
                 mle = self._mle_loss()
-                div_loss, stats = scorer.loss(
-                    self.dynamics, self.policy, real_buffer.sample(self.diversity_batch_size), self._termination
-                )
+                start = real_buffer.sample(self.diversity_batch_size)
+                div_loss, div_stats = scorer.loss(self.dynamics, self.policy, start, self._termination)
+            stats: dict[str, Any] = {**div_stats, "mle_loss": mle.detach() / self.dynamics.n_models}
             if not frozen:
                 # both losses summed over the elites: each model minimises its own L_MLE + lambda * L_div
-                loss = mle + self.diversity_coef * self.dynamics.n_models * div_loss
-                self.dynamics.optimizer.zero_grad()
-                loss.backward()
-                self.dynamics.optimizer.step()
-            mle_losses.append(mle.item() / self.dynamics.n_models)
+                weighted = self.diversity_coef * self.dynamics.n_models * div_loss
+                norms = self.dynamics.optimize({"mle": mle, "diversity": weighted})
+                stats.update({f"{name}_grad_norm": norm for name, norm in norms.items()})
+                stats["grad_norm_ratio"] = norms["diversity"] / norms["mle"].clamp_min(1e-12)
             stats_list.append(stats)
         self.dynamics.eval()
-        self.dynamics_stats = {"mle_loss": float(np.mean(mle_losses))}
-        self.dynamics_stats.update({key: float(np.mean([s[key] for s in stats_list])) for key in stats_list[-1]})
+        self.dynamics_stats = {key: float(np.mean([float(s[key]) for s in stats_list])) for key in stats_list[-1]}
+        if self.model_buffer is not None and len(self.model_buffer) > 0:
+            segments = self.model_buffer.sample(self.diversity_batch_size)
+            self.dynamics_stats.update(rollout_disagreement(self.dynamics, self.policy, segments))
         for key, value in self.dynamics_stats.items():
             self.logger.record(f"dynamics/{key}", value)
 
@@ -403,9 +391,8 @@ class MoDAP(OfflineAlgorithm):
         :param progress_bar: show a progress bar over epochs
         :return: the fit summary (epochs, holdout MSE per member, elite indices)
         """
-        summary = self.dynamics.fit(
-            self._require_offline_data(), logger=None, progress_bar=progress_bar, seed=self.seed, verbose=self.verbose
-        )
+        logger = getattr(self, "_logger", None)  # configured by learn(); None when called before it
+        summary = self.dynamics.fit(self._require_offline_data(), logger, progress_bar, self.seed, self.verbose)
         if self.verbose >= 1:
             print(f"Dynamics ensemble trained in {summary['epochs']} epochs; elites {summary['elite_indices'].tolist()}")
         return summary
@@ -414,6 +401,8 @@ class MoDAP(OfflineAlgorithm):
     def _on_learn_start(self, progress_bar: bool) -> None:
         if not self.dynamics.is_fitted:
             self.pretrain_dynamics(progress_bar=progress_bar)
+        else:
+            self.dynamics.ensure_holdout_errors(self._require_offline_data())
         if self._iteration_start_step is not None and (self.model_buffer is None or len(self.model_buffer) == 0):
             # a resumed run whose model segments were not saved: regenerate them rather than train on real data only
             warnings.warn("The model-rollout buffer is empty (not saved with the model): generating rollouts now.")
@@ -428,13 +417,33 @@ class MoDAP(OfflineAlgorithm):
         self._update_dynamics()
 
     # ------------------------------------------------------------------ save / load
+    def _resume_buffer(self) -> SegmentBuffer | None:
+        return getattr(self, "model_buffer", None)
+
+    def _replay_buffer_state(self) -> dict[str, Any] | None:
+        encoder_states = getattr(getattr(self, "_real_buffer", None), "hidden_encoder_states", None)
+        buffer = None if self.model_buffer is None else self.model_buffer.state_dict()
+        return None if buffer is None else {"model_buffer": buffer, "hidden_encoder_states": encoder_states}
+
+    def _set_replay_buffer_state(self, state: dict[str, Any]) -> None:
+        sizes = (self.rollout_length, self.dynamics.obs_dim, self.dynamics.action_dim, self.policy.gru_hidden_size)
+        capacity = self.rollout_batch_size * self.model_retain_iterations
+        self.model_buffer = SegmentBuffer.from_state_dict(state["model_buffer"], capacity, *sizes, device=self.device)
+        # the real GRU states of the saved run's last refresh, recomputed when the real buffer is (re)built
+        self._saved_hidden_encoders, self._real_buffer = state.get("hidden_encoder_states"), None
+
     def _excluded_save_params(self) -> list[str]:
         excluded = ["actor", "critic", "critic_target", "dynamics", "_real_buffer", "model_buffer", "_termination"]
-        return [*super()._excluded_save_params(), *excluded, "_pretrained_dynamics"]
+        return [
+            *super()._excluded_save_params(),
+            *excluded,
+            "_returns_to_go",
+            "_pretrained_dynamics",
+            "_saved_hidden_encoders",
+        ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "actor.optimizer", "critic.optimizer", "dynamics", "dynamics.optimizer"]
         if self.ent_coef_optimizer is not None:
-            state_dicts.append("ent_coef_optimizer")
-            return state_dicts, ["log_ent_coef"]
+            return [*state_dicts, "ent_coef_optimizer"], ["log_ent_coef"]
         return state_dicts, ["ent_coef_tensor"]

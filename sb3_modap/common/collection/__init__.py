@@ -4,10 +4,12 @@ Make Minari datasets from Gymnasium environments: random or saved SB3 policies, 
 - :mod:`~sb3_modap.common.collection.episodes`: run a policy for env episodes, evaluate its returns;
 - :mod:`~sb3_modap.common.collection.writing`: write Minari datasets (:func:`collect_dataset`);
 - :mod:`~sb3_modap.common.collection.sb3_models`: load a model saved by any SB3 algorithm;
-- :mod:`~sb3_modap.common.collection.recipe`: the D4RL recipe (:func:`d4rl_recipe`).
+- :mod:`~sb3_modap.common.collection.recipe`: the D4RL recipe (:func:`d4rl_recipe`);
+- :mod:`~sb3_modap.common.collection.importers`: D4RL hdf5, NeoRL, numpy arrays and SB3 replay buffers into Minari.
 """
 
 from sb3_modap.common.collection.episodes import evaluate_returns
+from sb3_modap.common.collection.importers import import_arrays, import_d4rl, import_neorl, import_npz, import_replay_buffer
 from sb3_modap.common.collection.recipe import d4rl_recipe
 from sb3_modap.common.collection.sb3_models import load_sb3_model
 from sb3_modap.common.collection.writing import collect_dataset
@@ -19,6 +21,11 @@ __all__ = [
     "collect_dataset",
     "d4rl_recipe",
     "evaluate_returns",
+    "import_arrays",
+    "import_d4rl",
+    "import_neorl",
+    "import_npz",
+    "import_replay_buffer",
     "load_sb3_model",
     "reference_scores",
 ]

@@ -249,6 +249,13 @@ def d4rl_recipe(
     expert_returns = evaluate_returns(env, model, n_eval_episodes, deterministic, eval_seed)
     log(f"final (expert) policy: mean return {expert_returns.mean():.1f} +/- {expert_returns.std():.1f}")
     if refs is None:
+        if expert_returns.mean() <= random_returns.mean():
+            raise ValueError(
+                f"The final SAC policy's mean return ({expert_returns.mean():.1f} over {n_eval_episodes} episodes) is not "
+                f"above that of random actions ({random_returns.mean():.1f}): the reference scores would be inverted. "
+                "Train longer (train_steps, --train-steps) or with other sac_kwargs, or give ref_min_score and "
+                f"ref_max_score (--ref-min-score/--ref-max-score). The checkpoints are in {save_dir}."
+            )
         refs = (float(random_returns.mean()), float(expert_returns.mean()))
         refs_source = (
             "measured by this recipe: ref_min_score is the mean return of uniform random actions and ref_max_score"

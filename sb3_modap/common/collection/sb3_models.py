@@ -77,6 +77,8 @@ def load_sb3_model(path: str | Path, algo: str | None = None, device: str = "cpu
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"No saved model at {path}")
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"{path} is not a zip file: pass a model saved with model.save() (a .zip), or 'random'")
     classes = _algorithm_classes()
     if algo is not None:
         key = algo.lower().replace("-", "_")
@@ -85,10 +87,12 @@ def load_sb3_model(path: str | Path, algo: str | None = None, device: str = "cpu
             names = sorted(c.__name__ for c in classes)
             raise ValueError(f"Unknown algorithm {algo!r}; available: {', '.join(names)}")
         return matches[0].load(path, device=device)
-    errors = []
+    errors: dict[str, list[str]] = {}
     for cls in _rank_algorithms(classes, _saved_data(path)):
         try:
             return cls.load(path, device=device)
         except Exception as exc:  # any failure means "not this algorithm": try the next one
-            errors.append(f"{cls.__name__}: {type(exc).__name__}: {exc}")
-    raise ValueError(f"Could not load {path} with any known algorithm; pass algo=... (--algo). Tried:\n" + "\n".join(errors))
+            errors.setdefault(f"{type(exc).__name__}: {exc}", []).append(cls.__name__)
+    # one line per distinct error, not one per algorithm
+    tried = [f"{', '.join(names)}: {error}" for error, names in errors.items()]
+    raise ValueError(f"Could not load {path} with any known algorithm; pass algo=... (--algo). Tried:\n" + "\n".join(tried))

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import shutil
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import gymnasium as gym
 import minari
 from minari.data_collector import EpisodeBuffer
 from minari.dataset.minari_dataset import parse_dataset_id
+from minari.namespace import create_namespace, list_local_namespaces
 from minari.storage.datasets_root_dir import get_dataset_path
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
@@ -20,6 +23,7 @@ from sb3_modap.common.collection.episodes import make_env, run_episodes
 from sb3_modap.common.collection.sb3_models import load_sb3_model
 from sb3_modap.common.d4rl import reference_scores
 from sb3_modap.common.env_ids import env_id_of
+from sb3_modap.common.save_util import atomic_directory
 
 __all__ = ["PolicyLike", "check_dataset_id", "collect_dataset", "resolve_ref_scores", "write_dataset"]
 
@@ -63,6 +67,11 @@ def resolve_ref_scores(
     if (ref_min_score is None) != (ref_max_score is None):
         raise ValueError("Give both ref_min_score and ref_max_score, or neither")
     if ref_min_score is not None and ref_max_score is not None:
+        if not float(ref_min_score) < float(ref_max_score):
+            raise ValueError(
+                f"ref_min_score ({ref_min_score}) must be below ref_max_score ({ref_max_score}): the random policy's "
+                "reference return first, the expert's second"
+            )
         return (float(ref_min_score), float(ref_max_score)), "given by the user"
     d4rl = reference_scores(env_id)
     if d4rl is not None:
@@ -101,10 +110,8 @@ def write_dataset(
     :return: the new dataset
     """
     path = get_dataset_path(dataset_id)
-    if path.exists():
-        if not overwrite:
-            check_dataset_id(dataset_id, overwrite)
-        shutil.rmtree(path)
+    if path.exists() and not overwrite:
+        check_dataset_id(dataset_id, overwrite)
     buffers = [
         EpisodeBuffer(
             id=i,
@@ -119,24 +126,48 @@ def write_dataset(
         for i, episode in enumerate(episodes)
     ]
     ref_min, ref_max = ref_scores if ref_scores is not None else (None, None)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="`author_email` is set to None")
-        return minari.create_dataset_from_buffers(
-            dataset_id,
-            buffers,
-            env=env.spec,
-            eval_env=env.spec,
-            algorithm_name=algorithm_name,
-            author=author,
-            author_email=author_email,
-            code_permalink=code_permalink,
-            observation_space=env.observation_space,
-            action_space=env.action_space,
-            ref_min_score=ref_min,
-            ref_max_score=ref_max,
-            num_episodes_average_score=num_episodes_average_score,
-            description=description,
-        )
+    namespace = parse_dataset_id(dataset_id)[0]
+    if namespace is not None and namespace not in list_local_namespaces():
+        create_namespace(namespace)  # in the real store: the staging one below is thrown away
+    # Written into a hidden staging store beside the target (Minari skips hidden folders), then swapped in: a failed
+    # write leaves an existing dataset as it was and no folder behind.
+    with atomic_directory(path, f"the Minari dataset {dataset_id!r}") as staging:
+        with _minari_store(staging / ".store"), warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="`author_email` is set to None")
+            minari.create_dataset_from_buffers(
+                dataset_id,
+                buffers,
+                env=env.spec,
+                eval_env=env.spec,
+                algorithm_name=algorithm_name,
+                author=author,
+                author_email=author_email,
+                code_permalink=code_permalink,
+                observation_space=env.observation_space,
+                action_space=env.action_space,
+                ref_min_score=ref_min,
+                ref_max_score=ref_max,
+                num_episodes_average_score=num_episodes_average_score,
+                description=description,
+            )
+        for entry in (staging / ".store").joinpath(*dataset_id.split("/")).iterdir():
+            os.rename(entry, staging / entry.name)
+        shutil.rmtree(staging / ".store")
+    return minari.load_dataset(dataset_id)
+
+
+@contextlib.contextmanager
+def _minari_store(root: Path) -> Iterator[None]:
+    """Point Minari at another datasets folder for the duration (``MINARI_DATASETS_PATH``)."""
+    previous = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    try:
+        yield
+    finally:
+        if previous is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = previous
 
 
 def _load_policy(
@@ -147,6 +178,8 @@ def _load_policy(
     if isinstance(policy, str) and policy == "random":
         if deterministic:
             warnings.warn("deterministic=True has no effect on random actions")
+        if algo is not None:
+            warnings.warn(f"algo={algo!r} has no effect on random actions: it names the algorithm of a saved model")
         return None, "uniform-random", "uniform random actions"
     if isinstance(policy, str | Path):
         model = load_sb3_model(policy, algo)

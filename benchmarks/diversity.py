@@ -1,0 +1,197 @@
+"""Does the diversity regulariser change the models? MoDAP's MI scorings against frozen models, one pre-trained ensemble.
+
+Every method starts from the same pre-trained ensemble (trained once, saved beside the results) and trains the same
+policy for ``--steps`` gradient steps; then the models are measured through the public API only
+(``model.dynamics.predict``):
+
+- in-support next-state MSE of the elites' mean prediction on dataset transitions;
+- off-support disagreement: the variance across elites of the predicted mean next state, each dimension divided by
+  the pre-trained ensemble's in-support MSE of that dimension (the same denominator for every method), averaged over
+  dimensions, on the transitions of other datasets of the env (``--off-datasets``: uniform-random and medium-replay
+  data) and on the states and actions of the trained policy in the real env;
+- ``posterior_accuracy`` and the gradient-norm ratio of ``L_div`` to ``L_MLE`` from the last model update.
+
+Datasets are made locally with the recipe (see ``benchmarks/datasets.md``), e.g.::
+
+    python benchmarks/diversity.py --env Hopper-v5 --dataset local/hopper/medium-v0 \\
+        --off-datasets local/hopper/random-v0 local/hopper/medium-replay-v0 --steps 3000
+
+and, in minutes, on the embedded Pendulum data (deterministic dynamics) against uniform-random Pendulum data::
+
+    python -m sb3_modap.collect --env Pendulum-v1 --policy random --steps 20000 --dataset-id local/pendulum/random-v0
+    python benchmarks/diversity.py --env Pendulum-v1 --dataset sb3-modap/pendulum/medium-v0 \\
+        --off-datasets local/pendulum/random-v0 --steps 1200 --n-models 3 --n-init-models 4 --net-arch 64 64 \\
+        --gru-hidden-size 16 --dynamics-net-arch 64 64 --dynamics-max-epochs 30 --rollout-batch-size 1000 \\
+        --rollout-freq 150 --diversity-batch-size 200
+
+writes ``benchmarks/results/diversity_<env>.{md,json}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+from sb3_modap import MoDAP, MutualInformationRegularizer
+from sb3_modap.common.data import load_offline_data
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+METHODS = {
+    "none": lambda args: None,
+    "mi_literal": lambda args: "mi_literal",  # Eq. 4 as written (0.1.0's "mi")
+    "mi": lambda args: MutualInformationRegularizer(temperature=args.temperature),  # the default scoring
+}
+
+
+def parse_args() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", required=True)
+    parser.add_argument("--dataset", required=True, help="the training dataset (Minari id)")
+    parser.add_argument("--off-datasets", nargs="*", default=[], help="datasets whose transitions are off the support")
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--steps", type=int, default=3000, help="policy gradient steps per method")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--diversity-coef", type=float, default=1.5)
+    parser.add_argument("--temperature", type=float, default=1.0, help="of the default (epistemic) scoring")
+    parser.add_argument("--n-models", type=int, default=5)
+    parser.add_argument("--n-init-models", type=int, default=7)
+    parser.add_argument("--net-arch", type=int, nargs="+", default=[128, 128])
+    parser.add_argument("--gru-hidden-size", type=int, default=64)
+    parser.add_argument("--dynamics-net-arch", type=int, nargs="+", default=[200, 200, 200, 200])
+    parser.add_argument("--dynamics-max-epochs", type=int, default=60)
+    parser.add_argument("--rollout-batch-size", type=int, default=10_000)
+    parser.add_argument("--rollout-freq", type=int, default=500)
+    parser.add_argument("--model-update-steps", type=int, default=50)
+    parser.add_argument("--diversity-batch-size", type=int, default=256)
+    parser.add_argument("--n-points", type=int, default=5000, help="transitions per measurement")
+    parser.add_argument("--policy-episodes", type=int, default=5, help="real-env episodes of the trained policy")
+    parser.add_argument("--tag", default=None, help="suffix of the output files")
+    return parser.parse_args()
+
+
+def subsample(data, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    index = rng.choice(data.n_transitions, size=min(n, data.n_transitions), replace=False)
+    return data.observations[index], data.actions[index], data.next_observations[index]
+
+
+def policy_visits(model: MoDAP, env: gym.Env, n_episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """States and deterministic actions of the trained policy in the real env."""
+    observations, actions = [], []
+    for episode in range(n_episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        state, start, done = None, True, False
+        while not done:
+            action, state = model.predict(obs, state=state, episode_start=np.array([start]), deterministic=True)
+            observations.append(obs)
+            actions.append(action)
+            obs, _, terminated, truncated, _ = env.step(action)
+            start, done = False, terminated or truncated
+    return np.asarray(observations, np.float32), np.asarray(actions, np.float32)
+
+
+def elite_variance(model: MoDAP, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """Variance across elites of the predicted mean next state, per dimension: ``(obs_dim,)``."""
+    mean, _ = model.dynamics.predict(obs, actions)  # (n_models, batch, obs_dim + 1)
+    return mean[:, :, :-1].var(axis=0).mean(axis=0)
+
+
+def in_support_mse(model: MoDAP, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+    mean, _ = model.dynamics.predict(obs, actions)
+    return ((mean[:, :, :-1] - next_obs[None]) ** 2).mean(axis=(0, 1))
+
+
+def main() -> None:
+    args = parse_args()
+    th.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    env = gym.make(args.env)
+    tag = args.tag or args.env
+    rng = np.random.default_rng(args.seed)
+    support = subsample(load_offline_data(args.dataset), args.n_points, rng)
+    off = {dataset_id: subsample(load_offline_data(dataset_id), args.n_points, rng)[:2] for dataset_id in args.off_datasets}
+    settings = dict(
+        n_models=args.n_models,
+        n_init_models=args.n_init_models,
+        rollout_batch_size=args.rollout_batch_size,
+        rollout_freq=args.rollout_freq,
+        batch_size=128,
+        model_update_steps=args.model_update_steps,
+        diversity_batch_size=args.diversity_batch_size,
+        diversity_coef=args.diversity_coef,
+        policy_kwargs=dict(net_arch=args.net_arch, gru_hidden_size=args.gru_hidden_size),
+    )
+    ensemble_path = RESULTS / f"diversity_{tag}_ensemble.pt"
+    if not ensemble_path.exists():
+        pretrain = MoDAP(
+            "MlpGruPolicy", env, dataset=args.dataset, seed=args.seed, verbose=1,
+            dynamics_kwargs=dict(net_arch=args.dynamics_net_arch, max_epochs=args.dynamics_max_epochs), **settings,
+        )  # fmt: skip
+        start = time.time()
+        pretrain.pretrain_dynamics()
+        print(f"pre-trained the ensemble in {time.time() - start:.0f} s")
+        pretrain.dynamics.save(str(ensemble_path))
+    rows = []
+    reference: dict[str, np.ndarray] = {}
+    for method in args.methods:
+        model = MoDAP(
+            "MlpGruPolicy", env, dataset=args.dataset, diversity_regularizer=METHODS[method](args),
+            dynamics=str(ensemble_path), seed=args.seed, **settings,
+        )  # fmt: skip
+        if not reference:
+            # the pre-trained ensemble's in-support MSE per dimension: one denominator for every method
+            reference["mse"] = in_support_mse(model, *support)
+        start = time.time()
+        model.learn(args.steps)
+        wall = time.time() - start
+        visits = policy_visits(model, env, args.policy_episodes, seed=10_000 + args.seed)
+        measured = {"policy visits": visits, **off}
+        row = {
+            "method": method,
+            "in_support_mse": float(in_support_mse(model, *support).mean()),
+            **{
+                f"disagreement[{name}]": float((elite_variance(model, *points) / reference["mse"]).mean())
+                for name, points in measured.items()
+            },
+            "disagreement[in support]": float((elite_variance(model, *support[:2]) / reference["mse"]).mean()),
+            "posterior_accuracy": model.dynamics_stats.get("posterior_accuracy"),
+            "grad_norm_ratio": model.dynamics_stats.get("grad_norm_ratio"),
+            "policy_return": None,
+            "wall_s": wall,
+        }
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    base = next((row for row in rows if row["method"] == "none"), None)
+    keys = [key for key in rows[0] if key.startswith("disagreement")]
+    lines = [
+        f"Diversity on `{args.dataset}` ({args.env}), {args.steps} gradient steps per method, seed {args.seed}, "
+        f"one pre-trained ensemble; load average {os.getloadavg()[0]:.2f}.",
+        "",
+        "| method | in-support MSE | " + " | ".join(keys) + " | posterior accuracy | grad-norm ratio |",
+        "| --- | ---: | " + " | ".join("---:" for _ in keys) + " | ---: | ---: |",
+    ]
+    for row in rows:
+        cells = [
+            f"{row['in_support_mse']:.3g}" + (f" ({row['in_support_mse'] / base['in_support_mse']:.2f}x)" if base else "")
+        ]
+        for key in keys:
+            ratio = f" ({row[key] / base[key]:.2f}x)" if base and base[key] > 0 else ""
+            cells.append(f"{row[key]:.3g}{ratio}")
+        accuracy, ratio = row["posterior_accuracy"], row["grad_norm_ratio"]
+        cells += [f"{accuracy:.3f}" if accuracy is not None else "", f"{ratio:.3f}" if ratio is not None else ""]
+        lines.append(f"| {row['method']} | " + " | ".join(cells) + " |")
+    table = "\n".join(lines) + "\n"
+    print(table)
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / f"diversity_{tag}.md").write_text(table)
+    (RESULTS / f"diversity_{tag}.json").write_text(json.dumps({"args": vars(args), "rows": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,52 @@
+"""Diagnostics logged during training: what the models and the critics get wrong, from tensors already at hand."""
+
+from __future__ import annotations
+
+import torch as th
+
+from sb3_modap.common.buffers import OfflineSegmentBuffer
+from sb3_modap.common.dynamics import DynamicsEnsemble
+from sb3_modap.common.recurrent.policies import MlpGruPolicy, RecurrentCritic
+from sb3_modap.common.type_aliases import SegmentSamples
+
+
+@th.no_grad()
+def rollout_disagreement(dynamics: DynamicsEnsemble, policy: MlpGruPolicy, segments: SegmentSamples) -> dict[str, float]:
+    """
+    The elites' disagreement (:meth:`DynamicsEnsemble.disagreement`) at the first and the last valid step of segments.
+
+    :param dynamics: the ensemble
+    :param policy: the policy whose squashed actions the segments hold
+    :param segments: model-rollout segments
+    :return: ``disagreement_start`` and ``disagreement_last``, averaged over segments
+    """
+    last = (segments.masks.sum(1).long() - 1).clamp_min(0)
+    rows = th.arange(len(last), device=last.device)
+    result = {}
+    for name, step in (("start", th.zeros_like(last)), ("last", last)):
+        actions = policy.unscale_action_tensor(segments.actions[rows, step])
+        result[f"disagreement_{name}"] = dynamics.disagreement(segments.observations[rows, step], actions).mean().item()
+    return result
+
+
+@th.no_grad()
+def real_value_check(
+    critic: RecurrentCritic, real_buffer: OfflineSegmentBuffer, returns_to_go: th.Tensor, n: int = 1024
+) -> dict[str, float]:
+    """
+    The critics' Q on real transitions next to the data's Monte-Carlo return from them: overestimation shows as
+    ``q_real`` far above ``mc_return_real`` (for a policy no better than the data's).
+
+    :param critic: the recurrent critics (the minimum of their Q is reported)
+    :param real_buffer: the real data, with the critics' GRU states
+    :param returns_to_go: :meth:`OfflineSegmentBuffer.returns_to_go` of the same buffer
+    :param n: transitions sampled
+    :return: ``q_real``, ``mc_return_real`` and their difference ``q_overestimation``, means over the sample
+    """
+    starts = real_buffer.sample_indices(n)
+    segments = real_buffer.segments(starts)
+    first_obs, first_action = segments.observations[:, :1], segments.actions[:, :1]
+    latent = critic.encoder(first_obs, segments.previous_actions.unsqueeze(1), segments.critic_hidden)
+    q_real = critic(first_obs, latent, first_action).min(dim=0).values.mean().item()
+    mc_return = returns_to_go[starts].mean().item()
+    return {"q_real": q_real, "mc_return_real": mc_return, "q_overestimation": q_real - mc_return}
