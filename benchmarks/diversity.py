@@ -70,7 +70,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--rollout-batch-size", type=int, default=10_000)
     parser.add_argument("--rollout-freq", type=int, default=500)
     parser.add_argument("--model-update-steps", type=int, default=50)
-    parser.add_argument("--diversity-batch-size", type=int, default=256)
+    parser.add_argument("--diversity-batch-size", type=int, default=128)
     parser.add_argument("--n-points", type=int, default=5000, help="transitions per measurement")
     parser.add_argument("--policy-episodes", type=int, default=5, help="real-env episodes of the trained policy")
     parser.add_argument("--tag", default=None, help="suffix of the output files")

@@ -136,6 +136,17 @@ def test_a_failed_save_keeps_the_old_file(writer, dataset, tmp_path, monkeypatch
     assert _debris(tmp_path, {path.name}) == []
 
 
+def test_saved_files_have_an_ordinary_mode_and_the_last_model_update(dataset, tmp_path):
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **TINY)
+    model.learn(TINY["rollout_freq"])  # ends on an iteration boundary: that iteration's model update has run
+    assert "mle_loss" in model.dynamics_stats
+    umask = os.umask(0)
+    os.umask(umask)
+    for path, save in ((tmp_path / "m.zip", model.save), (tmp_path / "d.pt", model.dynamics.save)):
+        save(path)
+        assert path.stat().st_mode & 0o777 == 0o666 & ~umask, path  # as open() would write it, not private
+
+
 def test_a_failed_dataset_overwrite_keeps_the_old_dataset(monkeypatch):
     dataset_id = f"test/atomic/data{uuid.uuid4().hex[:6]}-v0"
     collect_dataset("Pendulum-v1", "random", 30, dataset_id)

@@ -323,6 +323,16 @@ def test_parameter_errors(dataset, kwargs, match):
         MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **{**TINY, **kwargs})
 
 
+def test_rollout_horizon_fills_the_buffer_with_chained_segments(dataset):
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **{**TINY, "rollout_horizon": 3 * TINY["rollout_length"]})
+    model.learn(4)
+    # Pendulum never terminates: three segments per start, the buffer sized for them
+    assert len(model.model_buffer) == 3 * TINY["rollout_batch_size"]
+    assert model.model_buffer.capacity == 3 * TINY["rollout_batch_size"] * model.model_retain_iterations
+    with pytest.raises(ValueError, match="rollout_horizon must be a multiple of rollout_length=3, got 4"):
+        MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **{**TINY, "rollout_horizon": 4})
+
+
 def test_integral_floats_are_ints(dataset):
     # YAML and rl_zoo3's -params give 2.0 for 2
     model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **{**TINY, "n_models": 2.0, "batch_size": 16.0})

@@ -168,3 +168,45 @@ def test_rollout_uncertainty_penalty() -> None:
     assert th.equal(plain.observations, penalised.observations)
     assert (penalised.rewards < plain.rewards).all()
     assert stats["uncertainty_mean"] > 0 and "uncertainty_mean" not in plain_stats
+
+
+def test_long_rollout_is_cut_into_chained_segments() -> None:
+    """horizon = 3 k: three k-step segments per start, each starting where the last ended, GRU states carried."""
+    policy, ensemble = make_policy(), random_ensemble()
+    n, k = 6, 2
+    start = make_start(th.randn(n, OBS_DIM))
+    th.manual_seed(0)
+    segments, stats = model_rollout(policy, ensemble, start, k, never_terminate, horizon=3 * k)
+    assert segments.observations.shape == (3 * n, k + 1, OBS_DIM)
+    first, second, third = (SegmentSamples(*(x[i * n : (i + 1) * n] for x in segments)) for i in range(3))
+    assert th.equal(first.actor_hidden, start.actor_hidden) and th.equal(first.critic_hidden, start.critic_hidden)
+    for before, after in ((first, second), (second, third)):
+        th.testing.assert_close(after.observations[:, 0], before.observations[:, -1])
+        th.testing.assert_close(after.previous_actions, before.actions[:, -1])
+        # the stored states are those of the GRUs unrolled over the earlier segment
+        previous = th.cat([before.previous_actions.unsqueeze(1), before.actions[:, :-1]], dim=1)
+        with th.no_grad():
+            actor_z = policy.actor.encoder(before.observations[:, :-1], previous, before.actor_hidden)[:, -1]
+            critic_z = policy.critic.encoder(before.observations[:, :-1], previous, before.critic_hidden)[:, -1]
+        th.testing.assert_close(after.actor_hidden, actor_z)
+        th.testing.assert_close(after.critic_hidden, critic_z)
+    assert stats["alive_at_horizon"] == 1.0
+
+
+def test_long_rollout_drops_segments_after_termination() -> None:
+    n, k = 8, 2
+    calls = []
+
+    def termination_fn(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        calls.append(1)  # even rows end at the second step of their first segment
+        done = th.zeros(len(next_obs), dtype=th.bool)
+        if len(calls) == 2:
+            done[::2] = True
+        return done
+
+    start = make_start(th.randn(n, OBS_DIM))
+    segments, stats = model_rollout(make_policy(), random_ensemble(), start, k, termination_fn, horizon=2 * k)
+    assert len(segments.rewards) == n + n // 2  # the ended rows get no second segment
+    assert stats["alive_at_horizon"] == 0.5
+    with pytest.raises(ValueError, match="multiple"):
+        model_rollout(make_policy(), random_ensemble(), start, k, termination_fn, horizon=3)

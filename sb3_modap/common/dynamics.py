@@ -190,7 +190,12 @@ class DynamicsEnsemble(nn.Module):
                 f"The given dynamics ensemble models obs_dim={self.obs_dim}, action_dim={self.action_dim}; "
                 f"the env has {obs_dim} and {action_dim}."
             )
-        return copy.deepcopy(self).to(get_device(device))
+        copied = copy.deepcopy(self).to(get_device(device))
+        # Adam's moments do not move with the parameters: reload them onto the copy's device
+        state = copied.optimizer.state_dict()
+        copied.optimizer = copied.make_optimizer()
+        copied.optimizer.load_state_dict(state)
+        return copied
 
     def settings(self) -> dict[str, Any]:
         """The constructor arguments that rebuild this ensemble (without ``device``)."""
@@ -354,7 +359,9 @@ class DynamicsEnsemble(nn.Module):
         norms = {}
         for name, loss in losses.items():
             grads = th.autograd.grad(loss, params, allow_unused=True)
-            norms[name] = th.linalg.vector_norm(th.stack([th.linalg.vector_norm(g) for g in grads if g is not None]))
+            norms[name] = th.linalg.vector_norm(
+                th.stack([th.linalg.vector_norm(g) for g in grads if g is not None] or [th.zeros((), device=self.device)])
+            )
             total = [g if t is None else t if g is None else t + g for t, g in zip(total, grads)]
         for param, grad in zip(params, total):
             param.grad = grad
@@ -447,7 +454,8 @@ class DynamicsEnsemble(nn.Module):
         exact this is the data's noise std, so it tells what the data cannot resolve: aleatoric noise plus the
         models' epistemic error.
         """
-        return self.holdout_mse_by_dim[self.elite_indices].mean(0).sqrt()
+        # floored: a dimension the models predict exactly (a constant one) must not divide by zero
+        return self.holdout_mse_by_dim[self.elite_indices].mean(0).sqrt().clamp_min(1e-3)
 
     @th.no_grad()
     def disagreement(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:

@@ -303,13 +303,6 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         self._learn_start_time, self._learn_start_updates = time.time(), self._n_updates
         while self.num_timesteps < total_timesteps:
             try:
-                in_iteration = self._iteration_start_step is not None
-                if in_iteration and self.num_timesteps - self._iteration_start_step >= self.iteration_length:  # type: ignore[operator]
-                    # the policy is checked before the model update uses it, the models after
-                    self._check_finite()
-                    self._on_iteration_end()
-                    self._check_finite()
-                    self._iteration_start_step = None
                 if self._iteration_start_step is None:
                     self._iteration += 1
                     self._iteration_start_step = self.num_timesteps
@@ -318,6 +311,13 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
                 self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
                 self.train(gradient_steps=1, batch_size=self.batch_size)
                 self.num_timesteps += 1
+                if self.num_timesteps - self._iteration_start_step >= self.iteration_length:
+                    # at once, not at the next step: a run that stops here has had this iteration's model update
+                    # (the policy is checked before the update uses it, the models after)
+                    self._check_finite()
+                    self._on_iteration_end()
+                    self._check_finite()
+                    self._iteration_start_step = None
                 callback.update_locals(locals())
                 if not callback.on_step():
                     break
@@ -413,8 +413,10 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             self._logger = NormalizedScoreLogger(self._logger, self.normalized_score)
         callback = self._init_callback(callback, progress_bar=False)
         if progress_bar:
-            callback = CallbackList([callback, GradientStepProgressBar()])
-            callback.init_callback(self)
+            # initialised alone: the user's callbacks are initialised once
+            bar = GradientStepProgressBar()
+            bar.init_callback(self)
+            callback = CallbackList([callback, bar])
         return total_timesteps, callback
 
     def record_on_device(self, key: str, value: th.Tensor) -> None:

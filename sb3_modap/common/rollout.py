@@ -24,6 +24,7 @@ def model_rollout(
     uncertainty_penalty: float = 0.0,
     generator: th.Generator | None = None,
     chunk_size: int | None = None,
+    horizon: int | None = None,
 ) -> tuple[SegmentSamples, dict[str, float]]:
     """
     Roll the current actor out for ``rollout_length`` steps in the elite models, from all start states at once.
@@ -45,20 +46,36 @@ def model_rollout(
     :param generator: torch generator for reproducible sampling
     :param chunk_size: starts rolled out together (``None``: 4096 on CPU, where large activations are slower than
         chunks that stay in cache, all at once on GPU)
+    :param horizon: steps per start, a multiple of ``rollout_length`` (``None``: ``rollout_length``). Each start is
+        rolled out that long in its elite and cut into consecutive ``rollout_length``-step segments, each carrying the
+        actor's and the critic's GRU states and the previous action at its first state: the SAC update is the same,
+        but the policy is trained on the states its own closed loop reaches up to ``horizon`` steps from the data.
+        Segments that would start after a termination are dropped
     :return: the segments and statistics (``reward_mean``, ``termination_rate``, ``data_reward_mean``, ``reward_gap``,
-        ``uncertainty_mean``)
+        ``uncertainty_mean``; with a longer ``horizon``, ``alive_at_horizon``: the fraction of starts not terminated)
     """
+    horizon = rollout_length if horizon is None else horizon
+    if horizon < rollout_length or horizon % rollout_length:
+        raise ValueError(f"horizon must be a multiple of rollout_length={rollout_length}, got {horizon}")
     n = len(start.previous_actions)
     if chunk_size is None:
         chunk_size = 4096 if start.previous_actions.device.type == "cpu" else n
-    chunks, uncertainties = [], []
+    chunks, uncertainties, alive_at_horizon = [], [], 0
     for first in range(0, n, max(chunk_size, 1)):
         part = SegmentSamples(*(field[first : first + chunk_size] for field in start))
-        segments, uncertainty = _rollout_chunk(
-            policy, dynamics, part, rollout_length, termination_fn, obs_clip_margin, uncertainty_penalty, generator
-        )
-        chunks.append(segments)
-        uncertainties.append(uncertainty)
+        elite: th.Tensor | None = None
+        for _ in range(horizon // rollout_length):
+            segments, uncertainty, part, elite = _rollout_chunk(
+                policy, dynamics, part, rollout_length, termination_fn, obs_clip_margin, uncertainty_penalty, generator, elite
+            )
+            chunks.append(segments)
+            uncertainties.append(uncertainty)
+            # the next segments start where these ended, from the starts still alive
+            alive = segments.masks[:, -1] * (1.0 - segments.terminations[:, -1]) > 0
+            part, elite = SegmentSamples(*(field[alive] for field in part)), elite[alive]
+            if len(elite) == 0:
+                break
+        alive_at_horizon += len(elite) if elite is not None else 0
     segments = SegmentSamples(*(th.cat(fields, dim=0) for fields in zip(*chunks))) if len(chunks) > 1 else chunks[0]
     valid = segments.masks.sum()
     stats = {
@@ -68,6 +85,8 @@ def model_rollout(
         "data_reward_mean": float(dynamics.data_reward_mean),
     }
     stats["reward_gap"] = stats["reward_mean"] - stats["data_reward_mean"]
+    if horizon > rollout_length:
+        stats["alive_at_horizon"] = alive_at_horizon / max(n, 1)
     if uncertainty_penalty > 0:
         stats["uncertainty_mean"] = float(th.cat(uncertainties).mean())
     return segments, stats
@@ -82,16 +101,23 @@ def _rollout_chunk(
     obs_clip_margin: float,
     uncertainty_penalty: float,
     generator: th.Generator | None,
-) -> tuple[SegmentSamples, th.Tensor]:
-    """:func:`model_rollout` on one chunk of starts; returns the segments and the per-step uncertainties."""
+    elite_choice: th.Tensor | None = None,
+) -> tuple[SegmentSamples, th.Tensor, SegmentSamples, th.Tensor]:
+    """
+    :func:`model_rollout` on one chunk of starts (following ``elite_choice``, drawn uniformly when ``None``): the
+    segments, the per-step uncertainties, the starts of the segments that follow (last state, last action, both GRU
+    states) and the elite of each start.
+    """
     obs = start.observations[:, 0]
     n, device = len(obs), obs.device
-    elite_choice = th.randint(dynamics.n_models, (n,), device=device, generator=generator)
-    previous, hidden = start.previous_actions, start.actor_hidden
+    if elite_choice is None:
+        elite_choice = th.randint(dynamics.n_models, (n,), device=device, generator=generator)
+    previous, hidden, critic_hidden = start.previous_actions, start.actor_hidden, start.critic_hidden
     alive = th.ones(n, device=device)
     observations, actions, rewards, terminations, masks = [obs], [], [], [], []
     uncertainties = []
     for _ in range(rollout_length):
+        critic_hidden = policy.critic.encoder.step(obs, previous, critic_hidden)  # the state a next segment starts from
         action, hidden = policy.actor.step(obs, previous, hidden)
         env_action = policy.unscale_action_tensor(action)
         step = dynamics.step(obs, env_action, elite_choice, obs_clip_margin, generator)
@@ -119,4 +145,7 @@ def _rollout_chunk(
         actor_hidden=start.actor_hidden,
         critic_hidden=start.critic_hidden,
     )
-    return segments, th.stack(uncertainties) if uncertainties else th.zeros(0, device=device)
+    continuation = start._replace(
+        observations=obs.unsqueeze(1), previous_actions=previous, actor_hidden=hidden, critic_hidden=critic_hidden
+    )
+    return segments, th.stack(uncertainties) if uncertainties else th.zeros(0, device=device), continuation, elite_choice

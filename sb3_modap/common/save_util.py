@@ -49,6 +49,10 @@ def atomic_path(path: str | os.PathLike, what: str = "") -> Iterator[Path]:
         raise writable_error(target, exc, what) from exc
     os.close(fd)
     tmp = Path(tmp_name)
+    # mkstemp makes the file private (0600): give it the mode an ordinary write would (0666 less the umask)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
     try:
         yield tmp
         os.replace(tmp, target)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import warnings
 from typing import Any, ClassVar
 
@@ -15,7 +14,6 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update
 
 from sb3_modap.common.buffers import OfflineSegmentBuffer, SegmentBuffer, concat_segments, masked_mean
-from sb3_modap.common.checks import check_numbers
 from sb3_modap.common.diagnostics import real_value_check, rollout_disagreement
 from sb3_modap.common.diversity import DiversityRegularizer, MutualInformationRegularizer, make_diversity_regularizer
 from sb3_modap.common.dynamics import DynamicsEnsemble
@@ -24,31 +22,8 @@ from sb3_modap.common.rollout import model_rollout
 from sb3_modap.common.sac import entropy_coefficient_step, make_entropy_coefficient
 from sb3_modap.common.termination import TerminationFn, get_termination_fn
 from sb3_modap.common.type_aliases import SegmentSamples
+from sb3_modap.modap.arguments import check_arguments
 from sb3_modap.modap.policies import MlpGruPolicy, RecurrentActor, RecurrentCritic
-
-# integer arguments and their minimum; real ones and their interval (low, high, low open, high open)
-_INT_ARGUMENTS = dict.fromkeys(
-    ("batch_size", "target_update_interval", "n_models", "n_init_models", "rollout_length", "rollout_batch_size",
-     "rollout_freq", "model_retain_iterations", "hidden_refresh_freq", "diversity_batch_size", "dynamics_batch_size"), 1,
-) | {"model_update_steps": 0}  # fmt: skip
-_REAL_ARGUMENTS = dict(
-    tau=(0.0, 1.0, True, False), gamma=(0.0, 1.0, False, True), real_ratio=(0.0, 1.0, False, False),
-    diversity_coef=(0.0, math.inf, False, False), uncertainty_penalty=(0.0, math.inf, False, False),
-    obs_clip_margin=(0.0, math.inf, False, False),
-)  # fmt: skip
-
-
-_NOT_DYNAMICS_KWARGS = {"n_models", "n_init_models", "obs_dim", "action_dim", "device"}
-
-
-def _check_arguments(arguments: dict[str, Any]) -> dict[str, Any]:
-    """The numeric constructor arguments, checked (integral floats become ints); raises ``ValueError`` naming the bad one."""
-    checked = check_numbers(arguments, _INT_ARGUMENTS, _REAL_ARGUMENTS)
-    if checked["n_models"] > checked["n_init_models"]:
-        raise ValueError(f"Need n_models <= n_init_models, got {checked['n_models']} and {checked['n_init_models']}")
-    for key in sorted(set(arguments["dynamics_kwargs"] or {}) & _NOT_DYNAMICS_KWARGS):
-        raise ValueError(f"Pass {key!r} to MoDAP itself, not in dynamics_kwargs")
-    return checked
 
 
 class MoDAP(OfflineAlgorithm):
@@ -81,7 +56,9 @@ class MoDAP(OfflineAlgorithm):
     :param target_update_interval: update the target critics every this many gradient steps
     :param n_models: number of elite models (the MDPs of the set)
     :param n_init_models: number of models trained before elite selection
-    :param rollout_length: rollout horizon ``k``, also the length of the SAC segments
+    :param rollout_length: ``k``, the length of the SAC segments (and of each model rollout unless ``rollout_horizon``)
+    :param rollout_horizon: steps of each model rollout, a multiple of ``k``, cut into ``k``-step segments that carry
+        their GRU states: the policy trains on the states its closed loop reaches that far from the data (``None``: ``k``)
     :param rollout_batch_size: start states per rollout
     :param rollout_freq: policy gradient steps per iteration (a rollout starts each iteration)
     :param model_retain_iterations: the model buffer holds the segments of this many iterations
@@ -134,6 +111,7 @@ class MoDAP(OfflineAlgorithm):
         n_models: int = 5,
         n_init_models: int = 7,
         rollout_length: int = 5,
+        rollout_horizon: int | None = None,
         rollout_batch_size: int = 50_000,
         rollout_freq: int = 1000,
         model_retain_iterations: int = 5,
@@ -157,7 +135,7 @@ class MoDAP(OfflineAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        args = _check_arguments(locals())
+        args = check_arguments(locals())
         super().__init__(
             policy, env, dataset, learning_rate, batch_size=args["batch_size"], tau=args["tau"], gamma=args["gamma"],
             policy_kwargs=policy_kwargs, stats_window_size=stats_window_size, tensorboard_log=tensorboard_log,
@@ -170,6 +148,7 @@ class MoDAP(OfflineAlgorithm):
             args["rollout_length"], args["rollout_batch_size"], args["rollout_freq"]
         )  # fmt: skip
         self.model_retain_iterations, self.real_ratio = args["model_retain_iterations"], args["real_ratio"]
+        self.rollout_horizon = args["rollout_horizon"]
         self.hidden_refresh_freq, self.obs_clip_margin = args["hidden_refresh_freq"], args["obs_clip_margin"]
         self.diversity_regularizer = make_diversity_regularizer(diversity_regularizer, obs_clip_margin=self.obs_clip_margin)
         self.diversity_coef, self.diversity_batch_size = args["diversity_coef"], args["diversity_batch_size"]
@@ -186,6 +165,10 @@ class MoDAP(OfflineAlgorithm):
     @property
     def iteration_length(self) -> int:
         return self.rollout_freq
+
+    @property
+    def _segments_per_start(self) -> int:
+        return (getattr(self, "rollout_horizon", None) or self.rollout_length) // self.rollout_length
 
     # ------------------------------------------------------------------ setup
     def _setup_model(self) -> None:
@@ -269,7 +252,8 @@ class MoDAP(OfflineAlgorithm):
         optimizers = [self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer]
         self._update_learning_rate([optimizer for optimizer in optimizers if optimizer is not None])
         # with terminations a return can stop anywhere between 0 and the infinite-horizon bounds (tensors: no sync)
-        q_low = self.dynamics.reward_low.clamp(max=0.0) / (1.0 - self.gamma)
+        # penalised rewards go below the data's: no lower bound then, or it would undo the penalty
+        q_low = self.dynamics.reward_low.clamp(max=0.0) / (1.0 - self.gamma) if self.uncertainty_penalty == 0 else -th.inf
         q_high = self.dynamics.reward_high.clamp(min=0.0) / (1.0 - self.gamma)
         stats: dict[str, list[th.Tensor]] = {"actor_loss": [], "critic_loss": [], "ent_coef": [], "ent_coef_loss": []}
         for _ in range(gradient_steps):
@@ -293,7 +277,7 @@ class MoDAP(OfflineAlgorithm):
                 next_q = self.critic_target(next_obs, target_latent, next_actions).min(dim=0).values
                 next_q = next_q - ent_coef * next_log_prob
                 target_q = batch.rewards + (1.0 - batch.terminations) * self.gamma * next_q
-                target_q = th.minimum(th.maximum(target_q, q_low), q_high)
+                target_q = target_q.clamp(min=q_low).clamp(max=q_high)
 
             current_q = self.critic(obs, critic_latent[:, :-1], batch.actions)  # (n_critics, B, k)
             critic_loss = 0.5 * sum(masked_mean((q - target_q) ** 2, mask) for q in current_q)
@@ -327,14 +311,14 @@ class MoDAP(OfflineAlgorithm):
     def _generate_rollouts(self) -> None:
         """One iteration's model rollouts into the segment buffer."""
         if self.model_buffer is None:
-            capacity = self.rollout_batch_size * self.model_retain_iterations
+            capacity = self.rollout_batch_size * self._segments_per_start * self.model_retain_iterations
             dims = (self.dynamics.obs_dim, self.dynamics.action_dim, self.policy.gru_hidden_size)
             self.model_buffer = SegmentBuffer(capacity, self.rollout_length, *dims, self.device)
         self.policy.set_training_mode(False)
         starts = self.real_buffer.sample(self.rollout_batch_size)
         segments, stats = model_rollout(
             self.policy, self.dynamics, starts, self.rollout_length, self._termination, self.obs_clip_margin,
-            self.uncertainty_penalty,
+            self.uncertainty_penalty, horizon=self._segments_per_start * self.rollout_length,
         )  # fmt: skip
         self.model_buffer.add(segments)
         for name, value in stats.items():
@@ -427,7 +411,7 @@ class MoDAP(OfflineAlgorithm):
 
     def _set_replay_buffer_state(self, state: dict[str, Any]) -> None:
         sizes = (self.rollout_length, self.dynamics.obs_dim, self.dynamics.action_dim, self.policy.gru_hidden_size)
-        capacity = self.rollout_batch_size * self.model_retain_iterations
+        capacity = self.rollout_batch_size * self._segments_per_start * self.model_retain_iterations
         self.model_buffer = SegmentBuffer.from_state_dict(state["model_buffer"], capacity, *sizes, device=self.device)
         # the real GRU states of the saved run's last refresh, recomputed when the real buffer is (re)built
         self._saved_hidden_encoders, self._real_buffer = state.get("hidden_encoder_states"), None

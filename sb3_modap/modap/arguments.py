@@ -1,0 +1,36 @@
+"""The checks of MoDAP's constructor arguments: each fails at construction, naming the argument, value and range."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from sb3_modap.common.checks import as_int, check_numbers
+
+# integer arguments and their minimum; real ones and their interval (low, high, low open, high open)
+_INT_ARGUMENTS = dict.fromkeys(
+    ("batch_size", "target_update_interval", "n_models", "n_init_models", "rollout_length", "rollout_batch_size",
+     "rollout_freq", "model_retain_iterations", "hidden_refresh_freq", "diversity_batch_size", "dynamics_batch_size"), 1,
+) | {"model_update_steps": 0}  # fmt: skip
+_REAL_ARGUMENTS = dict(
+    tau=(0.0, 1.0, True, False), gamma=(0.0, 1.0, False, True), real_ratio=(0.0, 1.0, False, False),
+    diversity_coef=(0.0, math.inf, False, False), uncertainty_penalty=(0.0, math.inf, False, False),
+    obs_clip_margin=(0.0, math.inf, False, False),
+)  # fmt: skip
+
+
+_NOT_DYNAMICS_KWARGS = {"n_models", "n_init_models", "obs_dim", "action_dim", "device"}
+
+
+def check_arguments(arguments: dict[str, Any]) -> dict[str, Any]:
+    """The numeric constructor arguments, checked (integral floats become ints); raises ``ValueError`` naming the bad one."""
+    checked = check_numbers(arguments, _INT_ARGUMENTS, _REAL_ARGUMENTS)
+    if checked["n_models"] > checked["n_init_models"]:
+        raise ValueError(f"Need n_models <= n_init_models, got {checked['n_models']} and {checked['n_init_models']}")
+    horizon = arguments["rollout_horizon"]
+    checked["rollout_horizon"] = None if horizon is None else as_int("rollout_horizon", horizon, checked["rollout_length"])
+    if horizon is not None and checked["rollout_horizon"] % checked["rollout_length"]:
+        raise ValueError(f"rollout_horizon must be a multiple of rollout_length={checked['rollout_length']}, got {horizon!r}")
+    for key in sorted(set(arguments["dynamics_kwargs"] or {}) & _NOT_DYNAMICS_KWARGS):
+        raise ValueError(f"Pass {key!r} to MoDAP itself, not in dynamics_kwargs")
+    return checked
