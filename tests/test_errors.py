@@ -450,8 +450,13 @@ def test_resume_with_the_buffer_is_exact(stop, dataset, tmp_path):
     first.learn(stop)
     first.save(tmp_path / "model.zip")
     first.save_replay_buffer(tmp_path / "buffer")  # .pkl appended, as SB3 does
-    resumed = MoDAP.load(tmp_path / "model.zip", dataset=dataset)
-    resumed.load_replay_buffer(tmp_path / "buffer.pkl")
+    loaded = MoDAP.load(tmp_path / "model.zip", dataset=dataset)
+    loaded.load_replay_buffer(tmp_path / "buffer.pkl")
+    # saved again before any training (a copy of the checkpoint): what is pending is what is saved
+    loaded.save(tmp_path / "copy.zip")
+    loaded.save_replay_buffer(tmp_path / "copy.pkl")
+    resumed = MoDAP.load(tmp_path / "copy.zip", dataset=dataset)
+    resumed.load_replay_buffer(tmp_path / "copy.pkl")
     resumed_mix: list[tuple[int, float]] = []
     _record_mix(resumed, resumed_mix)
     with warnings.catch_warnings():

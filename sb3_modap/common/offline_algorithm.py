@@ -465,7 +465,9 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             self._check_finite()
         except NonFiniteError as exc:
             raise NonFiniteError(f"Refusing to save a model that diverged: {exc}") from None
-        self._rng_state = _get_rng_state()
+        # a loaded model that has not trained yet saves the streams it will resume from, and keeps them pending
+        pending = getattr(self, "_rng_state", None)
+        self._rng_state = pending if pending is not None else _get_rng_state()
         try:
             if isinstance(path, io.BufferedIOBase):
                 super().save(path, exclude, include)
@@ -475,7 +477,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             with atomic_path(target, f"the {type(self).__name__} model") as tmp:
                 super().save(tmp, exclude, include)
         finally:
-            self._rng_state = None
+            self._rng_state = pending
 
     @classmethod
     def load(  # type: ignore[override]

@@ -405,7 +405,9 @@ class MoDAP(OfflineAlgorithm):
         return getattr(self, "model_buffer", None)
 
     def _replay_buffer_state(self) -> dict[str, Any] | None:
+        # after load_replay_buffer and before the real buffer is rebuilt, the loaded states are still pending
         encoder_states = getattr(getattr(self, "_real_buffer", None), "hidden_encoder_states", None)
+        encoder_states = encoder_states or getattr(self, "_saved_hidden_encoders", None)
         buffer = None if self.model_buffer is None else self.model_buffer.state_dict()
         return None if buffer is None else {"model_buffer": buffer, "hidden_encoder_states": encoder_states}
 
