@@ -205,7 +205,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--exp-id", help="Experiment ID (default: 0: latest, -1: no exp folder)", default=0, type=int)
     parser.add_argument("--verbose", help="Verbose mode (0: no output, 1: INFO)", default=1, type=int)
     parser.add_argument("--no-render", action="store_true", default=False, help="Do not render (no video)")
-    parser.add_argument("--deterministic", action="store_true", default=False, help="Use deterministic actions")
+    parser.add_argument(
+        "--deterministic", action="store_true", default=False,
+        help="Use deterministic actions (the default here; accepted as in rl_zoo3, excludes --stochastic)",
+    )  # fmt: skip
     parser.add_argument("--device", help="PyTorch device to be use (ex: cpu, cuda...)", default="auto", type=str)
     parser.add_argument("--load-best", action="store_true", default=False, help="Load best model instead of last model")
     parser.add_argument("--load-checkpoint", type=int, help="Load the checkpoint of this many gradient steps")
@@ -235,7 +238,10 @@ def push_main(argv: Sequence[str] | None = None) -> str:
     from stable_baselines3.common.utils import set_random_seed
 
     register()
-    args = _parser().parse_args(with_defaults(sys.argv[1:] if argv is None else argv, "push_to_hub"))
+    parser = _parser()
+    args = parser.parse_args(with_defaults(sys.argv[1:] if argv is None else argv, "push_to_hub"))
+    if args.deterministic and args.stochastic:
+        parser.error("--deterministic and --stochastic exclude each other")
     env_name = args.env
     _, model_path, log_path = get_model_path(
         args.exp_id, args.folder, args.algo, env_name, args.load_best, args.load_checkpoint, args.load_last_checkpoint

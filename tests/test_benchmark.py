@@ -91,6 +91,9 @@ def test_resume_from_checkpoint(dataset, tmp_path, monkeypatch):
     assert failed["status"] == "failed" and failed["error"] == "RuntimeError: node lost"
     assert "failing_train" in failed["traceback"]
     assert json.loads(Path(jobs[0].result_path).read_text())["status"] == "failed"
+    # the checkpoint's buffer is named by its step, so a resumed model is never paired with another step's buffer
+    saved = sorted(os.listdir(jobs[0].checkpoint_dir))
+    assert ("model_buffer-50.pkl" in saved) == saves_model_buffer(MoDAP) and "model.zip" in saved
 
     monkeypatch.setenv("RESUMED", "1")
     calls.clear()

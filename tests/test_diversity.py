@@ -39,7 +39,9 @@ def mi_loss(
     th.manual_seed(seed)
     kwargs = {"first_scored_step": 0, **kwargs}
     regularizer = MutualInformationRegularizer(rollout_length=K, scoring=scoring, **kwargs)
-    return regularizer.loss(ensemble, policy, start, never_terminate)
+    regularizer.check(ensemble)  # as MoDAP does once per model update
+    loss, stats = regularizer.loss(ensemble, policy, start, never_terminate)
+    return loss, {key: float(value) for key, value in stats.items()}
 
 
 @pytest.mark.parametrize("scoring", MutualInformationRegularizer.SCORINGS)

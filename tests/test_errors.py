@@ -23,6 +23,7 @@ import torch as th
 from rl_zoo3.exp_manager import ExperimentManager
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from test_modap import TINY, make_pendulum_dataset
 
 from helpers import ACT_DIM, OBS_DIM, offline_data
@@ -498,3 +499,39 @@ def test_load_replay_buffer_errors(dataset, tmp_path):
     other = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **{**TINY, "rollout_length": 2})
     with pytest.raises(ValueError, match="rollout_length=3"):
         other.load_replay_buffer(tmp_path / "buffer.pkl")
+    # a buffer of another step than the model's is loaded with a warning (the resumed run would differ)
+    model.save(tmp_path / "model.zip")
+    model.learn(4, reset_num_timesteps=False)
+    model.save_replay_buffer(tmp_path / "later.pkl")
+    loaded = MoDAP.load(tmp_path / "model.zip", dataset=dataset)
+    with pytest.warns(UserWarning, match="saved at step 8, the model is at step 4"):
+        loaded.load_replay_buffer(tmp_path / "later.pkl")
+
+
+def test_load_names_a_bad_device_and_passes_machine_errors_through(dataset, tmp_path, monkeypatch):
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **TINY)
+    model.save(tmp_path / "model.zip")
+    with pytest.raises(ValueError, match="device='gpu' is not a torch device"):
+        MoDAP.load(tmp_path / "model.zip", device="gpu")
+
+    def out_of_memory(*args, **kwargs):
+        raise MemoryError("no memory left")
+
+    monkeypatch.setattr(OffPolicyAlgorithm, "load", out_of_memory)
+    with pytest.raises(MemoryError, match="no memory left"):  # not "is it a zip written by save()?"
+        MoDAP.load(tmp_path / "model.zip")
+
+
+def test_check_offline_env_closes_the_env_it_makes(monkeypatch):
+    from sb3_modap.common import offline_algorithm
+
+    closed: list[bool] = []
+
+    def make(*args, **kwargs):
+        env = gym.make("Pendulum-v1")
+        env.close = lambda: closed.append(True)  # type: ignore[method-assign]
+        return env
+
+    monkeypatch.setattr(offline_algorithm.gym, "spec", lambda env_id: SimpleNamespace(make=make))
+    offline_algorithm.check_offline_env("Pendulum-v1")
+    assert closed == [True]

@@ -115,3 +115,9 @@ def test_push_refuses_other_algorithms(capsys):
     with pytest.raises(SystemExit):
         push_main(["--algo", "sac", "--env", ENV_ID, "-f", "logs", "-orga", ORGANIZATION])
     assert "invalid choice: 'sac'" in capsys.readouterr().err
+
+
+def test_push_refuses_deterministic_with_stochastic(capsys):
+    with pytest.raises(SystemExit):
+        push_main(["--env", ENV_ID, "-f", "logs", "-orga", ORGANIZATION, "--deterministic", "--stochastic"])
+    assert "--deterministic and --stochastic exclude each other" in capsys.readouterr().err

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 import os
 import uuid
 
@@ -140,6 +141,14 @@ def test_frozen_models_without_regularizer(dataset):
     model.learn(50)
     assert all(th.equal(a, b) for a, b in zip(fitted, model.dynamics.parameters()))
     assert 0.0 <= model.dynamics_stats["posterior_accuracy"] <= 1.0
+    # the MI probe of frozen models can be switched off: no MI statistics, the disagreement still logged
+    quiet = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, diversity_regularizer=None, diversity_probe=False, **TINY)
+    quiet.learn(50)
+    assert "posterior_accuracy" not in quiet.dynamics_stats and "diversity_loss" not in quiet.dynamics_stats
+    assert quiet.dynamics_stats and all(math.isfinite(value) for value in quiet.dynamics_stats.values())
+    # reset_num_timesteps starts the iteration count (the GRU-refresh schedule) again, as a new run would
+    quiet.learn(20)
+    assert quiet._iteration == 2 and quiet.num_timesteps == 20
 
 
 def test_env_and_dataset_defaults(dataset):

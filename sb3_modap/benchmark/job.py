@@ -23,7 +23,23 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_modap.benchmark.spec import METHOD_LABELS, EnsembleSpec, JobSpec, canonical
 
-MODEL_FILE, BUFFER_FILE, STATE_FILE = "model.zip", "model_buffer.pkl", "state.json"
+MODEL_FILE, STATE_FILE = "model.zip", "state.json"
+# the model-rollout buffer of a checkpoint carries the checkpoint's step in its name: a crash between writing it and
+# the model leaves a buffer that no model's step names, so a resumed job never pairs a model with another step's buffer
+BUFFER_PREFIX = "model_buffer-"
+
+
+def buffer_path(checkpoint_dir: str, step: int) -> str:
+    """The model-rollout buffer of the checkpoint at ``step``."""
+    return os.path.join(checkpoint_dir, f"{BUFFER_PREFIX}{step}.pkl")
+
+
+def remove_buffers(checkpoint_dir: str, keep: str | None = None) -> None:
+    """Delete the checkpoint's model-rollout buffers, except ``keep``."""
+    for name in os.listdir(checkpoint_dir):
+        path = os.path.join(checkpoint_dir, name)
+        if name.startswith(BUFFER_PREFIX) and path != keep:
+            os.remove(path)
 
 
 # ---------------------------------------------------------------------- files
@@ -235,7 +251,7 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
     started = time.time()
     _set_threads()
     os.makedirs(spec.checkpoint_dir, exist_ok=True)
-    paths = {name: os.path.join(spec.checkpoint_dir, name) for name in (MODEL_FILE, BUFFER_FILE, STATE_FILE)}
+    paths = {name: os.path.join(spec.checkpoint_dir, name) for name in (MODEL_FILE, STATE_FILE)}
     dataset = resolve_dataset(spec.dataset)
     env, eval_env = make_env_from_dataset(dataset), Monitor(make_env_from_dataset(dataset, eval_env=True))
     status, _ = job_status(spec)
@@ -254,8 +270,9 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
         resumed_from = model.num_timesteps
         state["curve"] = [point for point in state["curve"] if point["step"] <= resumed_from]
         buffer = "regenerated"  # MoDAP regenerates rollouts for a resumed run whose buffer was not saved
-        if saves_model_buffer(MoDAP) and os.path.exists(paths[BUFFER_FILE]):
-            model.load_replay_buffer(paths[BUFFER_FILE])
+        saved_buffer = buffer_path(spec.checkpoint_dir, model.num_timesteps)
+        if saves_model_buffer(MoDAP) and os.path.exists(saved_buffer):
+            model.load_replay_buffer(saved_buffer)
             buffer = "restored"
     state["attempts"] += 1
     first_step, learn_start = model.num_timesteps, time.time()
@@ -275,11 +292,13 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
 
     def checkpoint() -> None:
         # the state last: a checkpoint counts once its state.json names its step
+        saved_buffer = buffer_path(spec.checkpoint_dir, model.num_timesteps)
         if saves_model_buffer(MoDAP) and model.num_timesteps < spec.steps:
-            model.save_replay_buffer(paths[BUFFER_FILE])  # written atomically
+            model.save_replay_buffer(saved_buffer)  # written atomically
         model.save(paths[MODEL_FILE] + ".tmp.zip")
         os.replace(paths[MODEL_FILE] + ".tmp.zip", paths[MODEL_FILE])
         write_json(paths[STATE_FILE], {**state, **timings(), "step": model.num_timesteps})
+        remove_buffers(spec.checkpoint_dir, keep=saved_buffer)
 
     curve: list[dict[str, Any]] = state["curve"]
     last_checkpoint = model.num_timesteps
@@ -310,8 +329,7 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
         callback.init_callback(model)
     if not curve or curve[-1]["step"] != model.num_timesteps:
         callback.evaluate_now()  # and checkpoints: the last step
-    if os.path.exists(paths[BUFFER_FILE]):  # a finished job needs no rollouts (they are large at the paper's sizes)
-        os.remove(paths[BUFFER_FILE])
+    remove_buffers(spec.checkpoint_dir)  # a finished job needs no rollouts (they are large at the paper's sizes)
     result = {
         "job_id": spec.job_id,
         "status": "done",

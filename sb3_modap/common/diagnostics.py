@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch as th
 
 from sb3_modap.common.buffers import OfflineSegmentBuffer
@@ -50,3 +52,18 @@ def real_value_check(
     q_real = critic(first_obs, latent, first_action).min(dim=0).values.mean().item()
     mc_return = returns_to_go[starts].mean().item()
     return {"q_real": q_real, "mc_return_real": mc_return, "q_overestimation": q_real - mc_return}
+
+
+def mean_statistics(stats_list: list[dict[str, Any]], device: th.device) -> dict[str, float]:
+    """
+    Each statistic's mean over steps, read with one host synchronisation: the steps keep them on the device.
+
+    :param stats_list: one dict per step, of floats or 0-d tensors, with the same keys
+    :param device: the device of the tensors
+    :return: the means, as floats (empty without steps)
+    """
+    if not stats_list:
+        return {}
+    keys = list(stats_list[-1])
+    values = [[th.as_tensor(stats[key], dtype=th.float32, device=device) for key in keys] for stats in stats_list]
+    return dict(zip(keys, th.stack([th.stack(row) for row in values]).mean(0).tolist()))

@@ -32,14 +32,22 @@ class DiversityRegularizer(ABC):
         policy: MlpGruPolicy,
         start: SegmentSamples,
         termination_fn: TerminationFn = never_terminate,
-    ) -> tuple[th.Tensor, dict[str, float]]:
+    ) -> tuple[th.Tensor, dict[str, float | th.Tensor]]:
         """
         :param dynamics: the ensemble (its elites are regularised)
         :param policy: the current policy, held fixed
         :param start: dataset start states with their recurrent states (``observations[:, 0]``, ``previous_actions``,
             ``actor_hidden``)
         :param termination_fn: the rollout termination function
-        :return: a scalar loss with gradients into the elites, and statistics to log under ``dynamics/``
+        :return: a scalar loss with gradients into the elites, and statistics to log under ``dynamics/`` (floats or
+            0-d tensors: tensors stay on the device until the iteration's end)
+        """
+
+    def check(self, dynamics: DynamicsEnsemble) -> None:  # noqa: B027 (optional hook, no-op by default)
+        """
+        Refuse an ensemble this regulariser cannot score, before a model update's steps (which then skip the check).
+
+        :param dynamics: the ensemble
         """
 
     def get_settings(self) -> dict[str, Any]:
@@ -126,6 +134,13 @@ class MutualInformationRegularizer(DiversityRegularizer):
         state.setdefault("first_scored_step", 0)
         self.__dict__.update(state)
 
+    def check(self, dynamics: DynamicsEnsemble) -> None:
+        if self.scoring == "epistemic" and not bool(th.isfinite(dynamics.epistemic_std).all()):
+            raise ValueError(
+                "The ensemble has no holdout errors (saved before sb3-modap 0.2.0?): call dynamics.set_holdout_errors(data) "
+                "or refit it, or use MutualInformationRegularizer(scoring='literal')."
+            )
+
     def step_log_likelihood(self, dynamics: DynamicsEnsemble, step: ModelStep) -> th.Tensor:
         """
         Every elite's log-likelihood of each row's generated target, as this regulariser scores it.
@@ -147,12 +162,7 @@ class MutualInformationRegularizer(DiversityRegularizer):
         policy: MlpGruPolicy,
         start: SegmentSamples,
         termination_fn: TerminationFn = never_terminate,
-    ) -> tuple[th.Tensor, dict[str, float]]:
-        if self.scoring == "epistemic" and not bool(th.isfinite(dynamics.epistemic_std).all()):
-            raise ValueError(
-                "The ensemble has no holdout errors (saved before sb3-modap 0.2.0?): call dynamics.set_holdout_errors(data) "
-                "or refit it, or use MutualInformationRegularizer(scoring='literal')."
-            )
+    ) -> tuple[th.Tensor, dict[str, float | th.Tensor]]:
         n_models, batch = dynamics.n_models, len(start.previous_actions)
         k = self.rollout_length or start.actions.shape[1]
         device = start.observations.device
@@ -183,7 +193,7 @@ class MutualInformationRegularizer(DiversityRegularizer):
         log_posterior = log_lik[diagonal, diagonal] - th.logsumexp(log_lik, dim=1)  # (generator, batch)
         loss = -(log_posterior.mean()) - math.log(n_models)
         accuracy = (log_lik.argmax(dim=1) == diagonal.unsqueeze(1)).float().mean()
-        return loss, {"diversity_loss": loss.item(), "posterior_accuracy": accuracy.item()}
+        return loss, {"diversity_loss": loss.detach(), "posterior_accuracy": accuracy}
 
 
 def make_diversity_regularizer(

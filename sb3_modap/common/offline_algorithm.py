@@ -92,9 +92,11 @@ def check_offline_env(env: GymEnv | str | None) -> None:
         )
     if isinstance(env, str):
         try:
-            space = gym.spec(env).make().action_space
+            made = gym.spec(env).make()
         except Exception as exc:
             raise ValueError(f"Could not make env {env!r}: {exc}") from exc
+        space = made.action_space
+        made.close()
     else:
         space = env.action_space
     if not isinstance(space, spaces.Box):
@@ -399,7 +401,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         if reset_num_timesteps:
             self.num_timesteps = 0
             self._episode_num = 0
-            self._iteration_start_step = None
+            self._iteration, self._iteration_start_step = 0, None  # a new run: the refresh schedule starts again
         else:
             total_timesteps += self.num_timesteps
             # a continued run after load(): the random streams go on from where save() left them
@@ -508,9 +510,14 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             path = _existing_zip(path)
             cls._check_saved_zip(path, custom_objects)
         try:
+            if device != "auto":
+                th.device(device)  # a bad device string fails here, not as a bad file
+        except (RuntimeError, TypeError) as exc:
+            raise ValueError(f"device={device!r} is not a torch device: use 'auto', 'cpu', 'cuda' or 'cuda:N'") from exc
+        try:
             model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
-        except FileNotFoundError:
-            raise
+        except (OSError, MemoryError, th.OutOfMemoryError):
+            raise  # the machine's failure (missing file, full disk, out of memory), not the zip's
         except Exception as exc:
             if isinstance(exc, ValueError) and "spaces do not match" in str(exc):
                 raise ValueError(
@@ -607,7 +614,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         state = self._replay_buffer_state()
         if state is None:
             raise ValueError(f"{type(self).__name__} has no buffered data to save yet: call learn() first.")
-        state = {"format": f"{type(self).__name__} replay buffer", **state}
+        state = {"format": f"{type(self).__name__} replay buffer", "num_timesteps": self.num_timesteps, **state}
         if isinstance(path, io.BufferedIOBase):
             th.save(state, path)  # type: ignore[arg-type]
             return
@@ -641,6 +648,12 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             found = state.get("format") if isinstance(state, dict) else type(state).__name__
             raise ValueError(f"{str(path)!r} is not a {expected} (found {found!r}).")
         self._set_replay_buffer_state(state)
+        saved_at = state.get("num_timesteps")  # absent in buffers saved before 0.2.0
+        if saved_at is not None and saved_at != self.num_timesteps:
+            warnings.warn(
+                f"The replay buffer {str(path)!r} was saved at step {saved_at}, the model is at step {self.num_timesteps}: "
+                "a resumed run then differs from the uninterrupted one. Load the buffer saved with this model's checkpoint."
+            )
 
     def set_parameters(self, load_path_or_dict: Any, exact_match: bool = True, device: th.device | str = "auto") -> None:
         """SB3's ``set_parameters``; new weights clear the divergence flags of the old ones."""

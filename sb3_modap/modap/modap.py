@@ -14,7 +14,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update
 
 from sb3_modap.common.buffers import OfflineSegmentBuffer, SegmentBuffer, concat_segments, masked_mean
-from sb3_modap.common.diagnostics import real_value_check, rollout_disagreement
+from sb3_modap.common.diagnostics import mean_statistics, real_value_check, rollout_disagreement
 from sb3_modap.common.diversity import DiversityRegularizer, MutualInformationRegularizer, make_diversity_regularizer
 from sb3_modap.common.dynamics import DynamicsEnsemble
 from sb3_modap.common.offline_algorithm import OfflineAlgorithm
@@ -71,6 +71,10 @@ class MoDAP(OfflineAlgorithm):
     :param diversity_batch_size: dataset start states per diversity-loss evaluation
     :param model_update_steps: ensemble gradient steps per iteration (with a regulariser)
     :param dynamics_batch_size: real transitions per MLE minibatch of the model updates
+    :param diversity_probe: with frozen models (no regulariser, or ``model_update_steps=0``), still evaluate the MI
+        objective once per iteration without gradients, logged as ``dynamics/diversity_loss`` and
+        ``dynamics/posterior_accuracy`` to compare with MoDAP runs (one MI loss evaluation per iteration; ``False``
+        skips it)
     :param uncertainty_penalty: MAPLE/MOPO reward penalty coefficient (0 for MoDAP, 0.25 for MAPLE's D4RL default)
     :param obs_clip_margin: rollout states are clipped to the data range widened by this fraction of its width
     :param dynamics: a pre-trained ``DynamicsEnsemble`` (or the path of one saved with ``DynamicsEnsemble.save``)
@@ -122,6 +126,7 @@ class MoDAP(OfflineAlgorithm):
         diversity_batch_size: int = 128,
         model_update_steps: int = 50,
         dynamics_batch_size: int = 256,
+        diversity_probe: bool = True,
         uncertainty_penalty: float = 0.0,
         obs_clip_margin: float = 0.1,
         dynamics: DynamicsEnsemble | str | None = None,
@@ -154,6 +159,7 @@ class MoDAP(OfflineAlgorithm):
         self.diversity_coef, self.diversity_batch_size = args["diversity_coef"], args["diversity_batch_size"]
         self.model_update_steps, self.dynamics_batch_size = args["model_update_steps"], args["dynamics_batch_size"]
         self.uncertainty_penalty = args["uncertainty_penalty"]
+        self.diversity_probe = bool(diversity_probe)
         self.dynamics_kwargs = dict(dynamics_kwargs or {})
         self.termination_fn = termination_fn
         self._pretrained_dynamics = DynamicsEnsemble.load(dynamics, device="cpu") if isinstance(dynamics, str) else dynamics
@@ -345,9 +351,12 @@ class MoDAP(OfflineAlgorithm):
         # frozen models (MAPLE-style): one no-grad evaluation of the MI objective, for comparison with MoDAP runs
         probe = MutualInformationRegularizer(self.rollout_length, obs_clip_margin=self.obs_clip_margin)
         scorer = probe if regularizer is None or frozen else regularizer
+        steps = (1 if getattr(self, "diversity_probe", True) else 0) if frozen else self.model_update_steps
+        if steps > 0:
+            scorer.check(self.dynamics)
         stats_list: list[dict[str, Any]] = []
         self.dynamics.train(not frozen)
-        for _ in range(1 if frozen else self.model_update_steps):
+        for _ in range(steps):
             with th.set_grad_enabled(not frozen):
                 mle = self._mle_loss()
                 start = real_buffer.sample(self.diversity_batch_size)
@@ -361,7 +370,7 @@ class MoDAP(OfflineAlgorithm):
                 stats["grad_norm_ratio"] = norms["diversity"] / norms["mle"].clamp_min(1e-12)
             stats_list.append(stats)
         self.dynamics.eval()
-        self.dynamics_stats = {key: float(np.mean([float(s[key]) for s in stats_list])) for key in stats_list[-1]}
+        self.dynamics_stats = mean_statistics(stats_list, self.device)
         if self.model_buffer is not None and len(self.model_buffer) > 0:
             segments = self.model_buffer.sample(self.diversity_batch_size)
             self.dynamics_stats.update(rollout_disagreement(self.dynamics, self.policy, segments))

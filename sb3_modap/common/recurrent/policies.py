@@ -246,11 +246,16 @@ class MlpGruPolicy(BasePolicy):
         return low + 0.5 * (scaled_action + 1.0) * (high - low)
 
     def _bounds(self, like: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        assert isinstance(self.action_space, spaces.Box)
-        return (
-            th.as_tensor(self.action_space.low, device=like.device, dtype=like.dtype).reshape(-1),
-            th.as_tensor(self.action_space.high, device=like.device, dtype=like.dtype).reshape(-1),
-        )
+        # cached per device and dtype: the rollouts and the MI loss unscale every step (a copy to the GPU each time)
+        cache: dict[tuple[th.device, th.dtype], tuple[th.Tensor, th.Tensor]] = self.__dict__.setdefault("_bounds_cache", {})
+        key = (like.device, like.dtype)
+        if key not in cache:
+            assert isinstance(self.action_space, spaces.Box)
+            cache[key] = (
+                th.as_tensor(self.action_space.low, device=like.device, dtype=like.dtype).reshape(-1),
+                th.as_tensor(self.action_space.high, device=like.device, dtype=like.dtype).reshape(-1),
+            )
+        return cache[key]
 
     # ------------------------------------------------------------------ acting
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
