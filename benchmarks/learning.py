@@ -2,10 +2,11 @@
 
 The issue-14 protocol, run through the benchmark suite (``python -m sb3_modap.benchmark``): every method and seed of a
 dataset starts from one shared pre-trained ensemble; each job writes its normalised-score curve; the suite writes
-``table.md`` and ``curves.png``. CPU protocol (reduced sizes), a few hours on 2 cores for both datasets and 2 seeds::
+``table.md`` and ``curves.png``. CPU protocol (reduced sizes and issue 14's 50-step model rollouts cut into 5-step
+segments), about 85 minutes on 2 cores per dataset for 3 methods x 2 seeds x 15k steps::
 
     python benchmarks/learning.py                                   # Hopper and Walker2d, seeds 0 1
-    python benchmarks/learning.py --datasets local/hopper/medium-v0 --steps 20000 --no-ray
+    python benchmarks/learning.py --datasets local/hopper/medium-v0 --steps 22500   # extends finished jobs
 
 Rerunning the same command resumes unfinished jobs and skips finished ones. The datasets are made with the recipe
 (``benchmarks/datasets.md``). Results go to ``benchmarks/results/learning/``.
@@ -25,12 +26,12 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--datasets", nargs="+", default=["local/hopper/medium-v0", "local/walker2d/medium-v0"])
     parser.add_argument("--seeds", nargs="+", default=["0", "1"])
-    parser.add_argument("--steps", default="30000")
-    parser.add_argument("--eval-freq", default="5000")
+    parser.add_argument("--steps", default="15000", help="a larger value extends finished jobs from their last checkpoint")
+    parser.add_argument("--eval-freq", default="2500")
     parser.add_argument("--no-ray", action="store_true", help="run the jobs one after another in this process")
     args, extra = parser.parse_known_args()
     argv = [
-        "--datasets", *args.datasets, "--methods", "none", "maple", "mi", "--seeds", *args.seeds,
+        "--datasets", *args.datasets, "--methods", "none", "mi", "maple", "--seeds", *args.seeds,
         "--protocol", "cpu", "--steps", args.steps, "--eval-freq", args.eval_freq, "--eval-episodes", "5",
         "--results", str(RESULTS), *(["--no-ray"] if args.no_ray else []), *extra,
     ]  # fmt: skip

@@ -205,7 +205,10 @@ def test_configs(name):
     for env_id in ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"):
         config = configs[env_id]
         assert (config["n_models"], config["n_init_models"]) == (n_models, n_init_models)
-        assert (config["rollout_length"], config["real_ratio"], config["rollout_batch_size"]) == (5, 0.05, 50_000)
+        assert (config["rollout_length"], config["real_ratio"]) == (5, 0.05)
+        # the paper's model steps per iteration, whether as 50,000 x 5 or as longer rollouts cut into 5-step segments
+        horizon = config.get("rollout_horizon") or config["rollout_length"]
+        assert config["rollout_batch_size"] * horizon == 250_000 and horizon % config["rollout_length"] == 0
         assert config["policy_kwargs"] == {"net_arch": [256, 256], "gru_hidden_size": 128}
         assert config["dynamics_kwargs"]["net_arch"] == [200] * 4
         assert int(config["n_timesteps"]) == 1_000_000

@@ -14,8 +14,9 @@ from typing import Any
 
 # Constructor settings of each protocol, on top of MoDAP's defaults; with the gradient steps and evaluation grid.
 # "paper": the paper's D4RL settings (MoDAP's defaults, written out so that a change of default does not move the
-# preset), for GPUs. "cpu": the reduced sizes of benchmarks/modap_vs_maple.py, whose throughput was measured on
-# 2 CPU cores. "tiny": seconds per job, to check a set-up end to end. The regulariser's own settings
+# preset), for GPUs. "cpu": reduced sizes for 2 CPU cores, with issue 14's long rollouts (1,000 starts x 50 steps cut
+# into 5-step segments: the model steps of 10,000 x 5) that made Hopper learn (benchmarks/results/learning/).
+# "tiny": seconds per job, to check a set-up end to end. The regulariser's own settings
 # (diversity_coef, ...) stay MoDAP's defaults in all three.
 PROTOCOLS: dict[str, dict[str, Any]] = {
     "paper": dict(
@@ -30,14 +31,14 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
         ),
     ),
     "cpu": dict(
-        steps=30_000,
-        eval_freq=3_000,
+        steps=15_000,
+        eval_freq=2_500,
         eval_episodes=5,
         kwargs=dict(
-            n_models=5, n_init_models=7, rollout_length=5, rollout_batch_size=5000, rollout_freq=250,
-            real_ratio=0.05, batch_size=256, diversity_batch_size=256, model_update_steps=20,
+            n_models=5, n_init_models=7, rollout_length=5, rollout_horizon=50, rollout_batch_size=1000,
+            rollout_freq=1000, real_ratio=0.05, batch_size=128, diversity_batch_size=256, model_update_steps=20,
             policy_kwargs=dict(net_arch=[128, 128], gru_hidden_size=64),
-            dynamics_kwargs=dict(net_arch=[200, 200, 200, 200], max_epochs=30),
+            dynamics_kwargs=dict(net_arch=[200, 200, 200, 200], max_epochs=15),
         ),
     ),
     "tiny": dict(

@@ -29,9 +29,11 @@ Pendulum-v1:
     max_epochs: 30
 
 # D4RL-style Minari datasets, with the paper's settings (5 of 7 models, k = 5, real ratio 0.05). The entries of the
-# other Gymnasium MuJoCo envs with a Minari mujoco/<env>/medium-v0 dataset reuse them (<<: *d4rl) and change the
-# dataset; the paper has no results on those envs, so their settings are a starting point, not tuned ones.
-Hopper-v5: &d4rl
+# other Gymnasium MuJoCo envs with a Minari mujoco/<env>/medium-v0 dataset reuse HalfCheetah's (<<: *d4rl) and change
+# the dataset; the paper has no results on those envs, so their settings are a starting point, not tuned ones.
+# Hopper rolls each start out 50 steps, cut into k = 5 segments (the same model steps: 5,000 x 50 = 50,000 x 5): with
+# 5-step rollouts from the data's states its policy falls after 50-90 steps (issue 14, benchmarks/results/learning/).
+Hopper-v5:
   n_timesteps: !!float 1e6
   policy: MlpGruPolicy
   dataset: mujoco/hopper/medium-v0
@@ -43,7 +45,8 @@ Hopper-v5: &d4rl
   n_init_models: 7
   n_models: 5
   rollout_length: 5
-  rollout_batch_size: 50000
+  rollout_horizon: 50
+  rollout_batch_size: 5000
   rollout_freq: 1000
   real_ratio: 0.05
   diversity_regularizer: mi
@@ -56,7 +59,7 @@ Hopper-v5: &d4rl
     net_arch: [200, 200, 200, 200]
     max_epochs: null
 
-HalfCheetah-v5:
+HalfCheetah-v5: &d4rl
   n_timesteps: !!float 1e6
   policy: MlpGruPolicy
   dataset: mujoco/halfcheetah/medium-v0

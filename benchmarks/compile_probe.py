@@ -1,0 +1,83 @@
+"""Does ``torch.compile`` pay for the SAC update on this machine? Eager against compiled, in the same process.
+
+The actor, critic and target critic of one model are compiled in place (``nn.Module.compile``: the state-dict keys and
+so save/load stay unchanged); the update rate is measured before and after, at the CPU protocol's policy sizes
+(128x128, GRU 64, batch 128 segments x k = 5) on a Hopper-v5 dataset. Writes ``results/compile_probe.{md,json}``::
+
+    OMP_NUM_THREADS=1 python benchmarks/compile_probe.py --dataset local/hopper/medium-v0 [--device cuda]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.logger import configure
+
+from sb3_modap import MoDAP
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def updates_per_second(model: MoDAP, calls: int) -> float:
+    model.train(gradient_steps=1, batch_size=model.batch_size)  # warm-up (and, compiled, the compilation)
+    if model.device.type == "cuda":
+        th.cuda.synchronize()
+    start = time.perf_counter()
+    for _ in range(calls):
+        model.train(gradient_steps=1, batch_size=model.batch_size)
+    if model.device.type == "cuda":
+        th.cuda.synchronize()
+    return calls / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", default="local/hopper/medium-v0")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--calls", type=int, default=40)
+    args = parser.parse_args()
+    th.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    model = MoDAP(
+        "MlpGruPolicy", None, dataset=args.dataset, batch_size=128, rollout_batch_size=500, seed=0, device=args.device,
+        policy_kwargs=dict(net_arch=[128, 128], gru_hidden_size=64), dynamics_kwargs=dict(net_arch=[64, 64]),
+    )  # fmt: skip
+    model.set_logger(configure(None, []))
+    data = model.real_buffer.data
+    model.dynamics.set_normalizers(data)  # unfitted weights: the update's cost does not depend on them
+    model.dynamics.set_holdout_errors(data, np.arange(min(1000, data.n_transitions)))
+    model._generate_rollouts()
+    load_before = os.getloadavg()[0]
+    eager = updates_per_second(model, args.calls)
+    start = time.perf_counter()
+    for module in (model.policy.actor, model.policy.critic, model.policy.critic_target):
+        module.compile()
+    model.train(gradient_steps=1, batch_size=model.batch_size)
+    compile_s = time.perf_counter() - start
+    compiled = updates_per_second(model, args.calls)
+    result = dict(
+        device=str(model.device), threads=th.get_num_threads(), torch=th.__version__, eager_updates_per_s=eager,
+        compiled_updates_per_s=compiled, ratio=compiled / eager, compile_s=compile_s,
+        load_average=[load_before, os.getloadavg()[0]],
+    )  # fmt: skip
+    table = (
+        f"Device {result['device']}, {result['threads']} thread(s), torch {th.__version__}, load average "
+        f"{load_before:.2f} / {os.getloadavg()[0]:.2f} (before / after); {args.calls} SAC updates each, same process.\n\n"
+        "| SAC update | updates/s |\n| --- | ---: |\n"
+        f"| eager | {eager:.1f} |\n| compiled (actor, critic, target) | {compiled:.1f} ({compiled / eager:.2f}x) |\n"
+        f"| compilation and first update | {compile_s:.0f} s |\n"
+    )
+    print(table)
+    suffix = "_cuda" if model.device.type == "cuda" else ""
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / f"compile_probe{suffix}.md").write_text(table)
+    (RESULTS / f"compile_probe{suffix}.json").write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
