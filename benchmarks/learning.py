@@ -8,6 +8,8 @@ segments), about 85 minutes on 2 cores per dataset for 3 methods x 2 seeds x 15k
     python benchmarks/learning.py                                   # Hopper and Walker2d, seeds 0 1
     python benchmarks/learning.py --datasets local/hopper/medium-v0 --steps 22500   # extends finished jobs
 
+An extended job starts from its last checkpoint with fresh model rollouts (a finished job keeps no rollout buffer).
+
 Rerunning the same command resumes unfinished jobs and skips finished ones. The datasets are made with the recipe
 (``benchmarks/datasets.md``). Results go to ``benchmarks/results/learning/``.
 """

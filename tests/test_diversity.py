@@ -10,6 +10,7 @@ import pytest
 import torch as th
 
 from helpers import ACT_DIM, OBS_DIM, constant_ensemble, make_policy, make_start
+from sb3_modap.common.diagnostics import mean_statistics
 from sb3_modap.common.diversity import DiversityRegularizer, MutualInformationRegularizer, make_diversity_regularizer
 from sb3_modap.common.dynamics import DynamicsEnsemble
 from sb3_modap.common.termination import never_terminate
@@ -39,7 +40,6 @@ def mi_loss(
     th.manual_seed(seed)
     kwargs = {"first_scored_step": 0, **kwargs}
     regularizer = MutualInformationRegularizer(rollout_length=K, scoring=scoring, **kwargs)
-    regularizer.check(ensemble)  # as MoDAP does once per model update
     loss, stats = regularizer.loss(ensemble, policy, start, never_terminate)
     return loss, {key: float(value) for key, value in stats.items()}
 
@@ -179,3 +179,30 @@ def test_old_margin_name_still_works() -> None:
 def test_custom_regularizer_is_abstract() -> None:
     with pytest.raises(TypeError):
         DiversityRegularizer()  # type: ignore[abstract]
+
+
+def test_mean_statistics_mixes_device_tensors_and_numbers() -> None:
+    steps = [
+        {"loss": th.tensor(1.0), "accuracy": th.tensor([0.5]), "count": 2},
+        {"loss": th.tensor(3.0), "accuracy": th.tensor([1.0]), "count": 16777217},
+    ]
+    means = mean_statistics(steps, th.device("cpu"))
+    assert list(means) == ["loss", "accuracy", "count"]
+    assert means["loss"] == 2.0 and means["accuracy"] == 0.75
+    assert means["count"] == (2 + 16777217) / 2  # plain numbers keep the host's float64
+    assert all(type(value) is float for value in means.values()) and mean_statistics([], th.device("cpu")) == {}
+
+
+def test_the_holdout_check_runs_once_per_measurement(monkeypatch) -> None:
+    ensemble, _ = gaussian_ensemble(np.eye(3), logstd=-1.0)
+    regularizer = MutualInformationRegularizer(rollout_length=K)
+    syncs: list[int] = []
+    original = th.Tensor.all
+    monkeypatch.setattr(th.Tensor, "all", lambda self, *args, **kwargs: syncs.append(1) or original(self, *args, **kwargs))
+    regularizer.check(ensemble)
+    regularizer.check(ensemble)
+    assert len(syncs) == 1
+    ensemble.holdout_mse_by_dim.fill_(float("nan"))  # measured again (here: lost): checked again, and refused
+    with pytest.raises(ValueError, match="set_holdout_errors"):
+        regularizer.check(ensemble)
+    assert "_checked" not in regularizer.get_settings() and "_checked" not in regularizer.__getstate__()

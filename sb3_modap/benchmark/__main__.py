@@ -40,7 +40,7 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--protocol", default="cpu", choices=sorted(PROTOCOLS),
         help="preset sizes, steps and evaluation grid: paper (1M steps, the paper's sizes, for GPUs), cpu (reduced "
-        "sizes, 30k steps), tiny (seconds); the flags below override it",
+        "sizes and 50-step rollouts in 5-step segments, 15k steps), tiny (seconds); the flags below override it",
     )  # fmt: skip
     parser.add_argument("--steps", type=int, help="policy gradient steps per job")
     parser.add_argument("--eval-freq", type=int, help="evaluate (and checkpoint) every this many gradient steps")

@@ -27,6 +27,7 @@ MODEL_FILE, STATE_FILE = "model.zip", "state.json"
 # the model-rollout buffer of a checkpoint carries the checkpoint's step in its name: a crash between writing it and
 # the model leaves a buffer that no model's step names, so a resumed job never pairs a model with another step's buffer
 BUFFER_PREFIX = "model_buffer-"
+LEGACY_BUFFER_FILE = "model_buffer.pkl"  # checkpoints written before 0.2.0: the buffer of the last checkpoint
 
 
 def buffer_path(checkpoint_dir: str, step: int) -> str:
@@ -38,7 +39,7 @@ def remove_buffers(checkpoint_dir: str, keep: str | None = None) -> None:
     """Delete the checkpoint's model-rollout buffers, except ``keep``."""
     for name in os.listdir(checkpoint_dir):
         path = os.path.join(checkpoint_dir, name)
-        if name.startswith(BUFFER_PREFIX) and path != keep:
+        if (name.startswith(BUFFER_PREFIX) or name == LEGACY_BUFFER_FILE) and path != keep:
             os.remove(path)
 
 
@@ -271,6 +272,9 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
         state["curve"] = [point for point in state["curve"] if point["step"] <= resumed_from]
         buffer = "regenerated"  # MoDAP regenerates rollouts for a resumed run whose buffer was not saved
         saved_buffer = buffer_path(spec.checkpoint_dir, model.num_timesteps)
+        legacy_buffer = os.path.join(spec.checkpoint_dir, LEGACY_BUFFER_FILE)
+        if not os.path.exists(saved_buffer) and os.path.exists(legacy_buffer):
+            saved_buffer = legacy_buffer  # older versions: the step of the model unless they crashed between the two
         if saves_model_buffer(MoDAP) and os.path.exists(saved_buffer):
             model.load_replay_buffer(saved_buffer)
             buffer = "restored"

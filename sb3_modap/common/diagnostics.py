@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch as th
 
 from sb3_modap.common.buffers import OfflineSegmentBuffer
@@ -56,14 +57,25 @@ def real_value_check(
 
 def mean_statistics(stats_list: list[dict[str, Any]], device: th.device) -> dict[str, float]:
     """
-    Each statistic's mean over steps, read with one host synchronisation: the steps keep them on the device.
+    Each statistic's mean over steps. The tensor statistics are read with one host synchronisation (the steps keep
+    them on the device); plain numbers are averaged on the host.
 
-    :param stats_list: one dict per step, of floats or 0-d tensors, with the same keys
+    :param stats_list: one dict per step with the same keys, of numbers or one-element tensors
     :param device: the device of the tensors
-    :return: the means, as floats (empty without steps)
+    :return: the means, as floats, in the keys' order (empty without steps)
     """
     if not stats_list:
         return {}
     keys = list(stats_list[-1])
-    values = [[th.as_tensor(stats[key], dtype=th.float32, device=device) for key in keys] for stats in stats_list]
-    return dict(zip(keys, th.stack([th.stack(row) for row in values]).mean(0).tolist()))
+    on_device = [key for key in keys if isinstance(stats_list[-1][key], th.Tensor)]
+    means: dict[str, float] = {}
+    if on_device:
+        rows = [
+            th.stack([th.as_tensor(stats[key], device=device).detach().float().reshape(()) for key in on_device])
+            for stats in stats_list
+        ]
+        means.update(zip(on_device, th.stack(rows).mean(0).tolist()))
+    for key in keys:
+        if key not in means:
+            means[key] = float(np.mean([float(stats[key]) for stats in stats_list]))
+    return {key: means[key] for key in keys}

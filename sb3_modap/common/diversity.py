@@ -134,12 +134,25 @@ class MutualInformationRegularizer(DiversityRegularizer):
         state.setdefault("first_scored_step", 0)
         self.__dict__.update(state)
 
+    def __getstate__(self) -> dict[str, Any]:
+        return {key: value for key, value in self.__dict__.items() if key != "_checked"}
+
+    def get_settings(self) -> dict[str, Any]:
+        return self.__getstate__()
+
     def check(self, dynamics: DynamicsEnsemble) -> None:
-        if self.scoring == "epistemic" and not bool(th.isfinite(dynamics.epistemic_std).all()):
+        if self.scoring != "epistemic":
+            return
+        # checked once per ensemble and measurement of its holdout errors: loss() calls it at every step
+        measured = (id(dynamics), dynamics.holdout_mse_by_dim._version)
+        if self.__dict__.get("_checked") == measured:
+            return
+        if not bool(th.isfinite(dynamics.epistemic_std).all()):
             raise ValueError(
                 "The ensemble has no holdout errors (saved before sb3-modap 0.2.0?): call dynamics.set_holdout_errors(data) "
                 "or refit it, or use MutualInformationRegularizer(scoring='literal')."
             )
+        self.__dict__["_checked"] = measured
 
     def step_log_likelihood(self, dynamics: DynamicsEnsemble, step: ModelStep) -> th.Tensor:
         """
@@ -163,6 +176,7 @@ class MutualInformationRegularizer(DiversityRegularizer):
         start: SegmentSamples,
         termination_fn: TerminationFn = never_terminate,
     ) -> tuple[th.Tensor, dict[str, float | th.Tensor]]:
+        self.check(dynamics)
         n_models, batch = dynamics.n_models, len(start.previous_actions)
         k = self.rollout_length or start.actions.shape[1]
         device = start.observations.device

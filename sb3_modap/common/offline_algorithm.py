@@ -106,6 +106,19 @@ def check_offline_env(env: GymEnv | str | None) -> None:
         )
 
 
+def _check_device(device: th.device | str) -> None:
+    """Refuse a device that is no torch device, or a GPU this machine lacks, naming it (not as a bad file)."""
+    if isinstance(device, str) and device == "auto":
+        return
+    try:
+        parsed = th.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"device={device!r} is not a torch device: use 'auto', 'cpu', 'cuda' or 'cuda:N'") from exc
+    if parsed.type == "cuda" and parsed.index is not None and th.cuda.is_available():
+        if parsed.index >= th.cuda.device_count():
+            raise ValueError(f"device={device!r}: this machine has {th.cuda.device_count()} CUDA GPU(s), numbered from 0")
+
+
 def _warn_if_no_cuda(device: th.device | str) -> None:
     """SB3 quietly falls back to the CPU when CUDA is asked for and missing: say so."""
     asked = device.type if isinstance(device, th.device) else str(device).split(":")[0]
@@ -509,14 +522,10 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         if isinstance(path, str | pathlib.Path):
             path = _existing_zip(path)
             cls._check_saved_zip(path, custom_objects)
-        try:
-            if device != "auto":
-                th.device(device)  # a bad device string fails here, not as a bad file
-        except (RuntimeError, TypeError) as exc:
-            raise ValueError(f"device={device!r} is not a torch device: use 'auto', 'cpu', 'cuda' or 'cuda:N'") from exc
+        _check_device(device)
         try:
             model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
-        except (OSError, MemoryError, th.OutOfMemoryError):
+        except (OSError, MemoryError, th.cuda.OutOfMemoryError):
             raise  # the machine's failure (missing file, full disk, out of memory), not the zip's
         except Exception as exc:
             if isinstance(exc, ValueError) and "spaces do not match" in str(exc):

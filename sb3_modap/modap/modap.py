@@ -71,10 +71,6 @@ class MoDAP(OfflineAlgorithm):
     :param diversity_batch_size: dataset start states per diversity-loss evaluation
     :param model_update_steps: ensemble gradient steps per iteration (with a regulariser)
     :param dynamics_batch_size: real transitions per MLE minibatch of the model updates
-    :param diversity_probe: with frozen models (no regulariser, or ``model_update_steps=0``), still evaluate the MI
-        objective once per iteration without gradients, logged as ``dynamics/diversity_loss`` and
-        ``dynamics/posterior_accuracy`` to compare with MoDAP runs (one MI loss evaluation per iteration; ``False``
-        skips it)
     :param uncertainty_penalty: MAPLE/MOPO reward penalty coefficient (0 for MoDAP, 0.25 for MAPLE's D4RL default)
     :param obs_clip_margin: rollout states are clipped to the data range widened by this fraction of its width
     :param dynamics: a pre-trained ``DynamicsEnsemble`` (or the path of one saved with ``DynamicsEnsemble.save``)
@@ -90,6 +86,10 @@ class MoDAP(OfflineAlgorithm):
     :param verbose: 0 no output, 1 info, 2 debug
     :param seed: seed of the pseudo-random generators
     :param device: ``"auto"``, ``"cpu"`` or ``"cuda"``
+    :param diversity_probe: with frozen models (no regulariser, or ``model_update_steps=0``), still evaluate the MI
+        objective once per iteration without gradients, logged as ``dynamics/diversity_loss`` and
+        ``dynamics/posterior_accuracy`` to compare with MoDAP runs (one MI loss evaluation per iteration; ``False``
+        skips it)
     :param _init_setup_model: whether to build the networks at creation
     """
 
@@ -126,7 +126,6 @@ class MoDAP(OfflineAlgorithm):
         diversity_batch_size: int = 128,
         model_update_steps: int = 50,
         dynamics_batch_size: int = 256,
-        diversity_probe: bool = True,
         uncertainty_penalty: float = 0.0,
         obs_clip_margin: float = 0.1,
         dynamics: DynamicsEnsemble | str | None = None,
@@ -138,6 +137,7 @@ class MoDAP(OfflineAlgorithm):
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
+        diversity_probe: bool = True,
         _init_setup_model: bool = True,
     ):
         args = check_arguments(locals())
