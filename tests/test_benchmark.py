@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import minari
+import numpy as np
 import pytest
 from test_modap import make_pendulum_dataset
 
@@ -17,6 +18,8 @@ from sb3_modap import MoDAP
 from sb3_modap.benchmark import build_suite, parse_sweep, run_suite, write_reports
 from sb3_modap.benchmark.__main__ import main
 from sb3_modap.benchmark.job import saves_model_buffer
+from sb3_modap.benchmark.report import dataset_scores
+from sb3_modap.common.data import load_offline_data
 from sb3_modap.common.dynamics import DynamicsEnsemble
 
 # the tiny protocol, shorter: 50 gradient steps, evaluated at 0, 25 and 50
@@ -220,6 +223,20 @@ def test_reports(tmp_path):
     assert "1 failed job(s)" in table and "- `d-maple-1`: RuntimeError: node lost\n" in table
     assert (tmp_path / "curves.png").read_bytes()[:4] == b"\x89PNG"
     assert not (tmp_path / "sweep.png").exists()
+    # with the behaviour data's level: a line under the table (and a dashed line in the curves)
+    write_reports(results, str(tmp_path), {"d/x/medium-v0": 14.25})
+    assert "The behaviour data (mean episode return, normalised): `d/x/medium-v0` 14.2." in (tmp_path / "table.md").read_text()
+
+
+def test_dataset_scores():
+    # the embedded Pendulum dataset has reference scores; a missing dataset is left out, not an error
+    embedded = "sb3-modap/pendulum/medium-v0"
+    data = load_offline_data(embedded)
+    returns = [data.rewards[start : start + length].sum() for start, length in zip(data.episode_starts, data.episode_lengths)]
+    scores = dataset_scores([embedded, "test/missing/none-v0", embedded])
+    assert list(scores) == [embedded] and data.ref_min_score is not None
+    assert scores[embedded] == pytest.approx(float(data.normalized_score(np.mean(returns))), rel=1e-5)
+    assert 35 < scores[embedded] < 50  # benchmarks/datasets.md: 41.7
 
 
 def test_sweep_report(tmp_path):

@@ -22,7 +22,7 @@ import os
 import sys
 import time
 
-from sb3_modap.benchmark.report import write_reports
+from sb3_modap.benchmark.report import dataset_scores, write_reports
 from sb3_modap.benchmark.runner import run_suite
 from sb3_modap.benchmark.spec import METHODS, PROTOCOLS, build_suite, parse_sweep
 
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         jobs, ensembles, use_ray=not args.no_ray, address=args.address, cpus_per_job=args.cpus_per_job,
         gpus_per_job=args.gpus_per_job, num_cpus=args.num_cpus, progress_interval=args.progress_interval,
     )  # fmt: skip
-    for path in write_reports(results, args.results):
+    for path in write_reports(results, args.results, dataset_scores(args.datasets)):
         print(f"[benchmark] wrote {path}")
     with open(os.path.join(args.results, "table.md")) as file:
         print(file.read(), end="")

@@ -34,13 +34,37 @@ def _mean_std(values: list[float]) -> str:
     return f"{np.mean(values):.1f} ± {np.std(values):.1f}"
 
 
-def write_table(results: list[dict[str, Any]], path: str) -> str:
+def dataset_scores(dataset_ids: list[str]) -> dict[str, float]:
+    """
+    The behaviour data's level: each dataset's mean episode return, normalised with its reference scores.
+
+    :param dataset_ids: Minari dataset ids
+    :return: the score of each dataset found on this machine with reference scores (others are left out: a
+        cluster's results can be reported where its data are not)
+    """
+    from sb3_modap.common.data import DatasetError, load_offline_data
+
+    scores = {}
+    for dataset_id in dict.fromkeys(dataset_ids):
+        try:
+            data = load_offline_data(dataset_id)
+        except (DatasetError, OSError, ValueError):
+            continue
+        score = data.normalized_score(float(np.add.reduceat(data.rewards, data.episode_starts).mean()))
+        if score is not None:
+            scores[dataset_id] = float(score)
+    return scores
+
+
+def write_table(results: list[dict[str, Any]], path: str, data_scores: dict[str, float] | None = None) -> str:
     """
     ``table.md``: the final normalised score, mean ± std over seeds (population std), per dataset, sweep point and
-    method, with the number of seeds, gradient steps, updates/s and wall time; then the failed jobs and their errors.
+    method, with the number of seeds, gradient steps, updates/s and wall time; then the behaviour data's level and
+    the failed jobs and their errors.
 
     :param results: the job results (:func:`~sb3_modap.benchmark.runner.run_suite`)
     :param path: the file to write
+    :param data_scores: the behaviour data's normalised return per dataset (:func:`dataset_scores`)
     :return: the markdown text
     """
     metric = "normalised score" if _has_scores(results) else "return (no reference scores)"
@@ -58,6 +82,10 @@ def write_table(results: list[dict[str, Any]], path: str) -> str:
         cells += [str(len(group)), "/".join(map(str, steps)), f"{np.mean(rates):.1f}" if rates else "n/a"]
         cells.append(f"{np.mean([r['wall_s'] for r in group]):.0f}")
         lines.append(f"| {' | '.join(cells)} |")
+    if data_scores:
+        lines += ["", "The behaviour data (mean episode return, normalised): " + ", ".join(
+            f"`{dataset}` {score:.1f}" for dataset, score in data_scores.items()
+        ) + "."]  # fmt: skip
     failed = [r for r in results if r.get("status") != "done"]
     if failed:
         lines += ["", f"{len(failed)} failed job(s) (rerun the same command to retry them):", ""]
@@ -81,13 +109,14 @@ def _figure(n_panels: int, width: float = 5.0, height: float = 3.6) -> tuple[Any
     return figure, axes[:n_panels]
 
 
-def plot_curves(results: list[dict[str, Any]], path: str) -> None:
+def plot_curves(results: list[dict[str, Any]], path: str, data_scores: dict[str, float] | None = None) -> None:
     """
     ``curves.png``: normalised score against gradient steps, mean ± std over seeds per method (and sweep point),
-    one panel per dataset (steps where every seed was evaluated).
+    one panel per dataset (steps where every seed was evaluated), with the behaviour data's level dashed.
 
     :param results: the job results
     :param path: the image to write
+    :param data_scores: the behaviour data's normalised return per dataset (:func:`dataset_scores`)
     """
     groups = _groups(results)
     datasets = list(dict.fromkeys(dataset for dataset, _, _ in groups))
@@ -109,6 +138,9 @@ def plot_curves(results: list[dict[str, Any]], path: str) -> None:
             )
             (line,) = axis.plot(common, mean, label=label)
             axis.fill_between(common, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        if data_scores and dataset in data_scores and _has_scores(results):
+            score = data_scores[dataset]
+            axis.axhline(score, color="grey", linestyle="--", linewidth=1, label=f"behaviour data ({score:.1f})")
         axis.set_title(dataset)
         axis.set_xlabel("gradient steps")
         axis.set_ylabel(ylabel)
@@ -161,20 +193,21 @@ def plot_sweep(results: list[dict[str, Any]], path: str) -> bool:
     return True
 
 
-def write_reports(results: list[dict[str, Any]], results_dir: str) -> list[str]:
+def write_reports(results: list[dict[str, Any]], results_dir: str, data_scores: dict[str, float] | None = None) -> list[str]:
     """
     Write ``table.md``, ``curves.png`` and (for a sweep) ``sweep.png`` into ``results_dir``.
 
     :param results: the job results
     :param results_dir: the suite's results folder
+    :param data_scores: the behaviour data's normalised return per dataset (:func:`dataset_scores`)
     :return: the paths written
     """
     os.makedirs(results_dir, exist_ok=True)
     paths = [os.path.join(results_dir, "table.md")]
-    write_table(results, paths[0])
+    write_table(results, paths[0], data_scores)
     if _groups(results):
         paths.append(os.path.join(results_dir, "curves.png"))
-        plot_curves(results, paths[-1])
+        plot_curves(results, paths[-1], data_scores)
     if plot_sweep(results, os.path.join(results_dir, "sweep.png")):
         paths.append(os.path.join(results_dir, "sweep.png"))
     return paths
