@@ -221,6 +221,8 @@ def test_reports(tmp_path):
     assert "| `d/x/medium-v0` | MoDAP (mi) | 50.0 ± 10.0 | 2 | 20 | 20.0 | 5 |" in table
     assert "| `d/x/medium-v0` | MAPLE-mode (maple) | 30.0 ± 0.0 | 1 | 20 |" in table
     assert "1 failed job(s)" in table and "- `d-maple-1`: RuntimeError: node lost\n" in table
+    # each seed's curve
+    assert "| method | seed | 0 | 10 | 20 |" in table and "| MoDAP (mi) | 1 | 0.0 | 20.0 | 60.0 |" in table
     assert (tmp_path / "curves.png").read_bytes()[:4] == b"\x89PNG"
     assert not (tmp_path / "sweep.png").exists()
     # with the behaviour data's level: a line under the table (and a dashed line in the curves)

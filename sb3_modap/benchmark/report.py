@@ -56,11 +56,28 @@ def dataset_scores(dataset_ids: list[str]) -> dict[str, float]:
     return scores
 
 
+def _curve_tables(results: list[dict[str, Any]]) -> list[str]:
+    """Every finished job's curve, one row per seed, one table per dataset (and sweep point): the score at each step."""
+    lines: list[str] = []
+    by_dataset: dict[tuple[str, str], list[tuple[str, dict[str, Any]]]] = defaultdict(list)
+    for (dataset, point, method), group in _groups(results).items():
+        by_dataset[(dataset, point)] += [(method, result) for result in sorted(group, key=lambda r: r.get("seed", 0))]
+    for (dataset, point), rows in by_dataset.items():
+        steps = sorted({p["step"] for _, result in rows for p in result["curve"]})
+        lines += ["", f"Curves on `{dataset}`{f' ({point})' if point else ''}, each seed:", ""]
+        lines += [f"| method | seed | {' | '.join(map(str, steps))} |", f"| --- | --- |{' ---: |' * len(steps)}"]
+        for method, result in rows:
+            scores = {p["step"]: _score(p) for p in result["curve"]}
+            cells = [f"{scores[step]:.1f}" if step in scores else "" for step in steps]
+            lines.append(f"| {METHOD_LABELS.get(method, method)} | {result.get('seed', '')} | {' | '.join(cells)} |")
+    return lines
+
+
 def write_table(results: list[dict[str, Any]], path: str, data_scores: dict[str, float] | None = None) -> str:
     """
     ``table.md``: the final normalised score, mean ± std over seeds (population std), per dataset, sweep point and
-    method, with the number of seeds, gradient steps, updates/s and wall time; then the behaviour data's level and
-    the failed jobs and their errors.
+    method, with the number of seeds, gradient steps, updates/s and wall time; then each seed's curve, the behaviour
+    data's level and the failed jobs and their errors.
 
     :param results: the job results (:func:`~sb3_modap.benchmark.runner.run_suite`)
     :param path: the file to write
@@ -82,6 +99,7 @@ def write_table(results: list[dict[str, Any]], path: str, data_scores: dict[str,
         cells += [str(len(group)), "/".join(map(str, steps)), f"{np.mean(rates):.1f}" if rates else "n/a"]
         cells.append(f"{np.mean([r['wall_s'] for r in group]):.0f}")
         lines.append(f"| {' | '.join(cells)} |")
+    lines += _curve_tables(results)
     if data_scores:
         lines += ["", "The behaviour data (mean episode return, normalised): " + ", ".join(
             f"`{dataset}` {score:.1f}" for dataset, score in data_scores.items()
