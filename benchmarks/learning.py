@@ -11,7 +11,7 @@ segments), about 85 minutes on 2 cores per dataset for 3 methods x 2 seeds x 15k
 An extended job starts from its last checkpoint with fresh model rollouts (a finished job keeps no rollout buffer).
 
 Rerunning the same command resumes unfinished jobs and skips finished ones. The datasets are made with the recipe
-(``benchmarks/datasets.md``). Results go to ``benchmarks/results/learning/``.
+(``benchmarks/datasets.md``). Results go to ``benchmarks/results/learning/<dataset>/``.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import argparse
 from pathlib import Path
 
 from sb3_modap.benchmark.__main__ import main as benchmark_main
+from sb3_modap.benchmark.spec import slug
 
 RESULTS = Path(__file__).resolve().parent / "results" / "learning"
 
@@ -32,12 +33,15 @@ def main() -> int:
     parser.add_argument("--eval-freq", default="2500")
     parser.add_argument("--no-ray", action="store_true", help="run the jobs one after another in this process")
     args, extra = parser.parse_known_args()
-    argv = [
-        "--datasets", *args.datasets, "--methods", "none", "mi", "maple", "--seeds", *args.seeds,
-        "--protocol", "cpu", "--steps", args.steps, "--eval-freq", args.eval_freq, "--eval-episodes", "5",
-        "--results", str(RESULTS), *(["--no-ray"] if args.no_ray else []), *extra,
-    ]  # fmt: skip
-    return benchmark_main(argv)
+    status = 0
+    for dataset in args.datasets:  # one results folder (table, curves, jobs, ensemble) per dataset
+        argv = [
+            "--datasets", dataset, "--methods", "none", "mi", "maple", "--seeds", *args.seeds,
+            "--protocol", "cpu", "--steps", args.steps, "--eval-freq", args.eval_freq, "--eval-episodes", "5",
+            "--results", str(RESULTS / slug(dataset)), *(["--no-ray"] if args.no_ray else []), *extra,
+        ]  # fmt: skip
+        status = max(status, benchmark_main(argv))
+    return status
 
 
 if __name__ == "__main__":
