@@ -151,7 +151,9 @@ def main() -> None:
         model.learn(args.steps)
         wall = time.time() - start
         visits = policy_visits(model, env, args.policy_episodes, seed=10_000 + args.seed)
-        measured = {"policy visits": visits, **off}
+        # each method's own policy goes elsewhere: the first method's visits are one state set common to all rows
+        reference.setdefault("visits", visits)  # type: ignore[arg-type]
+        measured = {"policy visits": visits, f"{args.methods[0]}-policy visits": reference["visits"], **off}
         row = {
             "method": method,
             "in_support_mse": float(in_support_mse(model, *support).mean()),
