@@ -12,6 +12,7 @@ from pathlib import Path
 import minari
 import numpy as np
 import pytest
+from matplotlib.axes import Axes
 from test_modap import make_pendulum_dataset
 
 from sb3_modap import MoDAP
@@ -106,6 +107,11 @@ def test_resume_from_checkpoint(dataset, tmp_path, monkeypatch):
     assert result["resumed_from"] == 50 and calls[0] == 50 and len(calls) == 50
     assert result["attempts"] == 2 and result["trained_steps"] == 100
     assert [point["step"] for point in result["curve"]] == [0, 25, 50, 75, 100]
+    # episode lengths survive the resume, in the result and in SB3's evaluations.npz (no zero placeholders)
+    lengths = [point["lengths"] for point in result["curve"]]
+    assert all(len(episodes) == 1 and episodes[0] > 0 for episodes in lengths)
+    saved_lengths = np.load(os.path.join(jobs[0].checkpoint_dir, "evaluations.npz"))["ep_lengths"]
+    np.testing.assert_array_equal(saved_lengths, lengths)
     assert result["model_buffer"] == ("restored" if saves_model_buffer(MoDAP) else "regenerated")
     # a finished job keeps its model, not its rollouts
     assert sorted(os.listdir(jobs[0].checkpoint_dir)) == ["evaluations.npz", "model.zip", "state.json"]
@@ -170,6 +176,12 @@ def test_build_suite_grid_and_ensembles(tmp_path):
     assert [job.job_id for job in again] == [job.job_id for job in jobs]
     other, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), params={"diversity_coef": 3.0})
     assert other[0].job_id not in {job.job_id for job in jobs} and other[0].kwargs["diversity_coef"] == 3.0
+    # MAPLE's penalty is its hyperparameter: a sweep sets it for maple jobs (and only for them: see the errors below)
+    penalties, _ = build_suite(
+        ["a/b/c-v0"], ["maple"], [0], str(tmp_path), protocol="cpu", sweep=parse_sweep(["uncertainty_penalty=0.25,1"])
+    )
+    assert [job.kwargs["uncertainty_penalty"] for job in penalties] == [0.25, 1]
+    assert penalties[1].kwargs["diversity_regularizer"] is None and penalties[1].job_id != penalties[0].job_id
     longer, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), steps=99)
     assert longer[0].job_id == build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path))[0][0].job_id
 
@@ -251,3 +263,18 @@ def test_sweep_report(tmp_path):
     table = (tmp_path / "table.md").read_text()
     assert "| `d/x/medium-v0` | n_models=10 rollout_length=5 | MoDAP (mi) | 15.5 ± 0.5 | 2 |" in table
     assert (tmp_path / "sweep.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_sweep_report_mixed_sweeps(tmp_path, monkeypatch):
+    # one folder, two sweeps over different keys, one of them with a non-numeric value: a panel each
+    results = [fake_result("maple", 0, [0.0, 3.0 * penalty], {"uncertainty_penalty": penalty}) for penalty in (1.0, 2.5)]
+    results += [fake_result("none", 0, [0.0, 4.0], {"rollout_horizon": horizon}) for horizon in (None, 50)]
+    results.append(fake_result("none", 0, [0.0, 5.0], {}))  # the unswept reference
+    panels = []
+    monkeypatch.setattr(Axes, "errorbar", lambda self, xs, means, **kwargs: panels.append((list(xs), list(means))))
+    paths = write_reports(results, str(tmp_path))
+    assert os.path.basename(paths[-1]) == "sweep.png"
+    assert panels == [
+        ([1.0, 2.5], [3.0, 7.5]),  # maple's penalties on a numeric axis
+        ([0, 1], [4.0, 4.0]),  # none's horizons None and 50 at evenly spaced ticks
+    ]

@@ -170,7 +170,7 @@ class BenchmarkEvalCallback(EvalCallback):
     :param eval_freq: evaluate every this many gradient steps
     :param n_eval_episodes: episodes per evaluation
     :param log_path: folder of SB3's ``evaluations.npz``
-    :param on_evaluation: ``(step, episode returns) -> None``, after each evaluation
+    :param on_evaluation: ``(step, episode returns, episode lengths) -> None``, after each evaluation
     """
 
     def __init__(
@@ -179,7 +179,7 @@ class BenchmarkEvalCallback(EvalCallback):
         eval_freq: int,
         n_eval_episodes: int,
         log_path: str,
-        on_evaluation: Callable[[int, list[float]], None],
+        on_evaluation: Callable[[int, list[float], list[int]], None],
     ):
         super().__init__(
             eval_env, n_eval_episodes=n_eval_episodes, eval_freq=eval_freq, log_path=log_path, deterministic=True, verbose=0
@@ -197,7 +197,11 @@ class BenchmarkEvalCallback(EvalCallback):
             return True
         start = time.time()
         continue_training = super()._on_step()
-        self.on_evaluation(self.num_timesteps, [float(r) for r in self.evaluations_results[-1]])
+        self.on_evaluation(
+            self.num_timesteps,
+            [float(r) for r in self.evaluations_results[-1]],
+            [int(n) for n in self.evaluations_length[-1]],
+        )
         self.eval_s += time.time() - start
         return continue_training
 
@@ -205,10 +209,12 @@ class BenchmarkEvalCallback(EvalCallback):
         """Evaluate at the model's current step, off the grid (the last step of a run not ending on it)."""
         assert self.model is not None
         start = time.time()
-        returns, _ = evaluate_policy(
+        returns, lengths = evaluate_policy(
             self.model, self.eval_env, self.n_eval_episodes, deterministic=True, return_episode_rewards=True
         )
-        self.on_evaluation(self.model.num_timesteps, [float(r) for r in returns])  # type: ignore[union-attr]
+        self.on_evaluation(
+            self.model.num_timesteps, [float(r) for r in returns], [int(n) for n in lengths]  # type: ignore[union-attr]
+        )
         self.eval_s += time.time() - start
 
 
@@ -307,12 +313,12 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
     curve: list[dict[str, Any]] = state["curve"]
     last_checkpoint = model.num_timesteps
 
-    def on_evaluation(step: int, returns: list[float]) -> None:
+    def on_evaluation(step: int, returns: list[float], lengths: list[int]) -> None:
         mean = float(np.mean(returns))
         score = model.normalized_score(mean)
         curve.append(
             {"step": step, "mean_return": mean, "std_return": float(np.std(returns)), "returns": returns,
-             "normalized_score": None if score is None else float(score)}
+             "lengths": lengths, "normalized_score": None if score is None else float(score)}
         )  # fmt: skip
         nonlocal last_checkpoint
         if step > 0 and (step - last_checkpoint >= spec.checkpoint_every or step >= spec.steps):
@@ -323,7 +329,8 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
     # SB3's evaluations.npz keeps the whole run's evaluations
     callback.evaluations_timesteps = [point["step"] for point in curve]
     callback.evaluations_results = [point["returns"] for point in curve]
-    callback.evaluations_length = [[0] * len(point["returns"]) for point in curve]
+    # points written before 0.2.0 have no lengths: 0 marks them unknown
+    callback.evaluations_length = [point.get("lengths", [0] * len(point["returns"])) for point in curve]
     callback.eval_env.seed(spec.seed)
     if model.num_timesteps < spec.steps:
         model.learn(

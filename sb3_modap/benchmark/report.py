@@ -180,28 +180,32 @@ def plot_sweep(results: list[dict[str, Any]], path: str) -> bool:
     done = [r for r in results if r.get("status") == "done" and r.get("point")]
     if not done:
         return False
-    keys = list(done[0]["point"])
-    x_key = "rollout_length" if "rollout_length" in keys else keys[-1]
-    line_keys = [key for key in keys if key != x_key]
-    panels = list(dict.fromkeys((r["dataset"], r["method"]) for r in done))
+    # one panel per dataset, method and set of swept keys: a folder may hold several sweeps
+    panels = list(dict.fromkeys((r["dataset"], r["method"], tuple(r["point"])) for r in done))
     figure, axes = _figure(len(panels))
     ylabel = "final normalised score" if _has_scores(results) else "final return"
-    for axis, (dataset, method) in zip(axes, panels):
+    for axis, (dataset, method, keys) in zip(axes, panels):
+        x_key = "rollout_length" if "rollout_length" in keys else keys[-1]
+        line_keys = [key for key in keys if key != x_key]
         lines: dict[str, dict[Any, list[float]]] = defaultdict(lambda: defaultdict(list))
         for r in done:
-            if (r["dataset"], r["method"]) == (dataset, method):
+            if (r["dataset"], r["method"], tuple(r["point"])) == (dataset, method, keys):
                 label = " ".join(f"{key}={r['point'][key]}" for key in line_keys) or method
                 lines[label][r["point"][x_key]].append(
                     r["final_score"] if r.get("final_score") is not None else r["final_return"]
                 )
-        xs_all = sorted({x for by_x in lines.values() for x in by_x})
-        if all(isinstance(x, (int, float)) for x in xs_all):
-            axis.set_xticks(xs_all)
+        xs_all = list(dict.fromkeys(x for by_x in lines.values() for x in by_x))
+        numeric = all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in xs_all)
+        # numbers on a numeric axis; other values (None, names) at evenly spaced ticks, in the order swept
+        position = {x: x if numeric else i for i, x in enumerate(xs_all)}
+        axis.set_xticks([position[x] for x in xs_all])
+        if not numeric:
+            axis.set_xticklabels([str(x) for x in xs_all])
         for label, by_x in lines.items():
-            xs = sorted(by_x)
+            xs = sorted(by_x, key=lambda x: position[x])
             means = [np.mean(by_x[x]) for x in xs]
             stds = [np.std(by_x[x]) for x in xs]
-            axis.errorbar(xs, means, yerr=stds, marker="o", capsize=3, label=label)
+            axis.errorbar([position[x] for x in xs], means, yerr=stds, marker="o", capsize=3, label=label)
         axis.set_title(f"{dataset}: {METHOD_LABELS.get(method, method)}")
         axis.set_xlabel("rollout length k" if x_key == "rollout_length" else x_key)
         axis.set_ylabel(ylabel)

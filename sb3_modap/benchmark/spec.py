@@ -59,6 +59,9 @@ METHODS: dict[str, dict[str, Any]] = {
     "none": dict(diversity_regularizer=None, uncertainty_penalty=0.0),  # frozen models, no penalty (the ablation)
     "maple": dict(diversity_regularizer=None, uncertainty_penalty=0.25),  # MAPLE: frozen models, MOPO-style penalty
 }
+# of those, the ones that are a method's hyperparameter rather than its definition: -params / --sweep may set them
+# (MAPLE's penalty coefficient, as MOPO's lambda is swept), e.g. --methods maple --sweep uncertainty_penalty=0.25,1.0
+METHOD_TUNABLE: dict[str, frozenset[str]] = {"maple": frozenset({"uncertainty_penalty"})}
 METHOD_LABELS = {"mi": "MoDAP (mi)", "none": "frozen models (none)", "maple": "MAPLE-mode (maple)"}
 
 # the constructor arguments that make an ensemble: jobs agreeing on them (and on the dataset) share one
@@ -256,7 +259,7 @@ def build_suite(
     for name, value in (("steps", steps), ("eval_freq", eval_freq), ("eval_episodes", eval_episodes)):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be a positive integer, got {value!r}")
-    method_keys = {key for method in methods for key in METHODS[method]}
+    method_keys = {key for method in methods for key in METHODS[method] if key not in METHOD_TUNABLE.get(method, ())}
     for origin, overrides in [("-params", params), *(("--sweep", point) for point in points)]:
         clash = sorted(method_keys & set(overrides))
         if clash:
@@ -274,7 +277,9 @@ def build_suite(
         path = os.path.join(results_dir, "ensembles", f"{slug(dataset)}-{n_models}of{n_init}-{key}.pt")
         ensembles.setdefault(path, EnsembleSpec(dataset, ensemble_kwargs, path, ensemble_seed, device))
         for method, seed in itertools.product(methods, seeds):
-            job_kwargs = {**kwargs, **METHODS[method]}
+            tunable = METHOD_TUNABLE.get(method, frozenset())
+            fixed = {key: value for key, value in METHODS[method].items() if key not in tunable}
+            job_kwargs = {**{key: METHODS[method][key] for key in tunable}, **kwargs, **fixed}
             # steps and device stay out of the name: a longer --steps resumes a finished job, and devices differ
             digest = hashlib.sha1(
                 canonical([dataset, method, seed, job_kwargs, eval_freq, eval_episodes, os.path.basename(path)]).encode()
