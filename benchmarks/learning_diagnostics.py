@@ -23,6 +23,19 @@ At every ``--eval-freq`` steps it records:
 
 ``falls``  the elites near falls: dataset transitions that end in a termination within a few steps, the elites'
 predictions there and whether the termination rule fires on them.
+
+``policy-states``  where a trained policy goes: its deterministic episodes in the real env, scored along the way by
+its own ensemble (``model.dynamics.predict``): MAPLE's penalty (the largest elite std norm of the next state), the
+elites' disagreement (std across elites of the mean next state, as a norm) and the elites' reward and next-state
+errors against the real env, early in the episode and over its last steps, beside the same numbers on the data::
+
+    python benchmarks/learning_diagnostics.py policy-states --model JOB/model.zip --out logs/diag/states.json
+
+``replay``  check b on a trained policy: its model rollouts from dataset states, ``--replay-lengths`` steps long,
+replayed in MuJoCo with the same actions from the same starts (reward per step, falls the models miss)::
+
+    python benchmarks/learning_diagnostics.py replay --model JOB/model.zip --env Walker2d-v5 \
+        --dataset local/walker2d/medium-v0 --replay-lengths 5 50 --out logs/diag/replay.json
 """
 
 from __future__ import annotations
@@ -39,6 +52,7 @@ import torch as th
 
 from sb3_modap import MoDAP
 from sb3_modap.common.buffers import SegmentBuffer
+from sb3_modap.common.data import load_offline_data
 from sb3_modap.common.dynamics import DynamicsEnsemble
 from sb3_modap.common.rollout import model_rollout
 from sb3_modap.common.type_aliases import SegmentSamples
@@ -481,9 +495,85 @@ def cmd_falls(args: argparse.Namespace) -> None:
         json.dump(out, f, indent=1)
 
 
+def _uncertainty(dyn: DynamicsEnsemble, obs: np.ndarray, actions: np.ndarray) -> dict[str, np.ndarray]:
+    """MAPLE's penalty and the elites' disagreement at each (obs, action), and the elites' mean predictions."""
+    mean, std = dyn.predict(obs.astype(np.float32), actions.astype(np.float32))
+    return {
+        "penalty": np.linalg.norm(std[..., :-1], axis=-1).max(0),
+        "disagreement": np.linalg.norm(mean[..., :-1].std(0), axis=-1),
+        "mean": mean,
+    }
+
+
+def cmd_policy_states(args: argparse.Namespace) -> None:
+    """A trained policy's real-env states, scored by its ensemble, beside the data's."""
+    model = MoDAP.load(args.model, device="cpu")
+    dyn = model.dynamics
+    data = load_offline_data(args.dataset)
+    rng = np.random.default_rng(args.seed)
+    idx = rng.choice(len(data.observations), min(5000, len(data.observations)), replace=False)
+    actions = data.actions[idx]  # the env's units, as predict takes them
+    on_data = _uncertainty(dyn, data.observations[idx], actions)
+    uniform = rng.uniform(model.action_space.low, model.action_space.high, actions.shape)
+    on_uniform = _uncertainty(dyn, data.observations[idx], uniform)
+    out: dict[str, Any] = {
+        "model": args.model,
+        "data": {key: float(on_data[key].mean()) for key in ("penalty", "disagreement")},
+        "data_states_uniform_actions": {key: float(on_uniform[key].mean()) for key in ("penalty", "disagreement")},
+        "episodes": [],
+    }
+    env = gym.make(args.env)
+    last = args.last_steps
+    for episode in range(args.eval_episodes):
+        obs, _ = env.reset(seed=10000 + episode)
+        state, start, done = None, np.ones(1, dtype=bool), False
+        observations, taken, rewards, next_observations = [], [], [], []
+        terminated = False
+        while not done:
+            action, state = model.predict(obs[None], state=state, episode_start=start, deterministic=True)
+            start[:] = False
+            observations.append(obs)
+            taken.append(action[0])
+            obs, reward, terminated, truncated, _ = env.step(action[0])
+            rewards.append(reward)
+            next_observations.append(obs)
+            done = terminated or truncated
+        scored = _uncertainty(dyn, np.array(observations), np.array(taken))
+        reward_error = np.abs(scored["mean"][..., -1] - np.array(rewards)).mean(0)
+        state_error = np.abs(scored["mean"][..., :-1] - np.array(next_observations)).mean((0, 2))
+        parts = {"early": slice(0, max(1, len(rewards) - last)), f"last_{last}": slice(-last, None)}
+        out["episodes"].append(
+            {"length": len(rewards), "terminated": bool(terminated), "return": float(np.sum(rewards)),
+             "reward_per_step": float(np.mean(rewards)),
+             **{f"{name}_{key}": float(values[part].mean()) for name, part in parts.items()
+                for key, values in (("penalty", scored["penalty"]), ("disagreement", scored["disagreement"]),
+                                    ("reward_abs_err", reward_error), ("next_obs_abs_err", state_error))}}
+        )  # fmt: skip
+    print(json.dumps(out, indent=1))
+    with open(args.out, "w") as f:
+        json.dump(out, f, indent=1)
+
+
+def cmd_replay(args: argparse.Namespace) -> None:
+    """:func:`replay_check` on a trained model, at each of ``--replay-lengths``."""
+    th.manual_seed(args.seed)
+    model = MoDAP.load(args.model, device="cpu", dataset=args.dataset)
+    stepper = MujocoStepper(args.env)
+    out: dict[str, Any] = {"model": args.model, "starts": args.replay_starts}
+    for length in args.replay_lengths:
+        model.rollout_length = length  # one segment of this length per start
+        out[f"length_{length}"] = replay_check(model, stepper, args.replay_starts)
+    print(json.dumps(out, indent=1))
+    with open(args.out, "w") as f:
+        json.dump(out, f, indent=1)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("command", choices=["pretrain", "train", "falls"])
+    parser.add_argument("command", choices=["pretrain", "train", "falls", "policy-states", "replay"])
+    parser.add_argument("--model", default=None, help="policy-states: a trained MoDAP zip")
+    parser.add_argument("--replay-lengths", type=int, nargs="+", default=[5, 50], help="replay: rollout lengths")
+    parser.add_argument("--last-steps", type=int, default=20, help="policy-states: the episodes' last steps scored apart")
     parser.add_argument("--dataset", default="local/hopper/medium-v0")
     parser.add_argument("--env", default="Hopper-v5")
     parser.add_argument("--ensemble", default="logs/diag/hopper_ensemble.pt")
@@ -522,7 +612,11 @@ def main() -> None:
     parser.add_argument("--verbose", action="store_true")
     args = parser.parse_args()
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    {"pretrain": cmd_pretrain, "train": cmd_train, "falls": cmd_falls}[args.command](args)
+    commands = {
+        "pretrain": cmd_pretrain, "train": cmd_train, "falls": cmd_falls, "policy-states": cmd_policy_states,
+        "replay": cmd_replay,
+    }  # fmt: skip
+    commands[args.command](args)
 
 
 if __name__ == "__main__":

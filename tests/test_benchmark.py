@@ -176,7 +176,7 @@ def test_build_suite_grid_and_ensembles(tmp_path):
     assert [job.job_id for job in again] == [job.job_id for job in jobs]
     other, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), params={"diversity_coef": 3.0})
     assert other[0].job_id not in {job.job_id for job in jobs} and other[0].kwargs["diversity_coef"] == 3.0
-    # MAPLE's penalty is its hyperparameter: a sweep sets it for maple jobs (and only for them: see the errors below)
+    # MAPLE's penalty is its hyperparameter: a sweep sets it for maple (and mi) jobs, never for none (errors below)
     penalties, _ = build_suite(
         ["a/b/c-v0"], ["maple"], [0], str(tmp_path), protocol="cpu", sweep=parse_sweep(["uncertainty_penalty=0.25,1"])
     )
@@ -189,7 +189,7 @@ def test_build_suite_grid_and_ensembles(tmp_path):
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        (dict(params={"uncertainty_penalty": 1.0}), "which --methods mi maple sets"),
+        (dict(params={"uncertainty_penalty": 1.0}, methods=["mi", "none"]), "which --methods mi none sets"),
         (dict(params={"seed": 3}), "which the benchmark sets itself"),
         (dict(params={"n_model": 3}), "not an argument of MoDAP"),
         (dict(sweep=[{"diversity_regularizer": "mi"}]), "which --methods mi maple sets"),
@@ -198,8 +198,9 @@ def test_build_suite_grid_and_ensembles(tmp_path):
     ],
 )
 def test_build_suite_errors(tmp_path, kwargs, message):
+    methods = kwargs.pop("methods", ["mi", "maple"])
     with pytest.raises(ValueError, match=message):
-        build_suite(["a/b/c-v0"], ["mi", "maple"], [0], str(tmp_path), **kwargs)
+        build_suite(["a/b/c-v0"], methods, [0], str(tmp_path), **kwargs)
 
 
 def test_parse_sweep_errors():
