@@ -29,7 +29,8 @@ its own ensemble (``model.dynamics.predict``): MAPLE's penalty (the largest elit
 elites' disagreement (std across elites of the mean next state, as a norm) and the elites' reward and next-state
 errors against the real env, early in the episode and over its last steps, beside the same numbers on the data::
 
-    python benchmarks/learning_diagnostics.py policy-states --model JOB/model.zip --out logs/diag/states.json
+    python benchmarks/learning_diagnostics.py policy-states --model JOB/model.zip --env Hopper-v5 \
+        --dataset local/hopper/medium-v0 --out logs/diag/states.json
 
 ``replay``  check b on a trained policy: its model rollouts from dataset states, ``--replay-lengths`` steps long,
 replayed in MuJoCo with the same actions from the same starts (reward per step, falls the models miss)::
@@ -541,7 +542,10 @@ def cmd_policy_states(args: argparse.Namespace) -> None:
         scored = _uncertainty(dyn, np.array(observations), np.array(taken))
         reward_error = np.abs(scored["mean"][..., -1] - np.array(rewards)).mean(0)
         state_error = np.abs(scored["mean"][..., :-1] - np.array(next_observations)).mean((0, 2))
-        parts = {"early": slice(0, max(1, len(rewards) - last)), f"last_{last}": slice(-last, None)}
+        # disjoint parts: an episode no longer than --last-steps has no early part
+        parts = {f"last_{last}": slice(-last, None)}
+        if len(rewards) > last:
+            parts["early"] = slice(0, len(rewards) - last)
         out["episodes"].append(
             {"length": len(rewards), "terminated": bool(terminated), "return": float(np.sum(rewards)),
              "reward_per_step": float(np.mean(rewards)),
@@ -611,6 +615,8 @@ def main() -> None:
     parser.add_argument("--save-policy", default=None)
     parser.add_argument("--verbose", action="store_true")
     args = parser.parse_args()
+    if args.command in ("policy-states", "replay") and args.model is None:
+        parser.error(f"{args.command} needs --model, the zip of a trained MoDAP (a benchmark job's model.zip)")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     commands = {
         "pretrain": cmd_pretrain, "train": cmd_train, "falls": cmd_falls, "policy-states": cmd_policy_states,

@@ -117,6 +117,19 @@ def test_resume_from_checkpoint(dataset, tmp_path, monkeypatch):
     assert sorted(os.listdir(jobs[0].checkpoint_dir)) == ["evaluations.npz", "model.zip", "state.json"]
 
 
+def test_off_grid_last_evaluation(dataset, tmp_path):
+    # a run that does not end on the evaluation grid is evaluated at its last step, in the result and in SB3's npz
+    jobs, ensembles = build_suite(
+        [dataset.spec.dataset_id], ["none"], [0], str(tmp_path), protocol="tiny", steps=30, eval_freq=25, eval_episodes=1
+    )
+    [result] = run_suite(jobs, ensembles, use_ray=False, log=lambda line: None)
+    assert result["status"] == "done", result.get("traceback")
+    assert [point["step"] for point in result["curve"]] == [0, 25, 30]
+    saved = np.load(os.path.join(jobs[0].checkpoint_dir, "evaluations.npz"))
+    np.testing.assert_array_equal(saved["timesteps"], [0, 25, 30])
+    np.testing.assert_array_equal(saved["ep_lengths"], [point["lengths"] for point in result["curve"]])
+
+
 def test_failure_isolation_and_shared_ensemble(dataset, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("SB3_MODAP_OFFLINE", "1")
     fit, fits = DynamicsEnsemble.fit, []
@@ -189,7 +202,8 @@ def test_build_suite_grid_and_ensembles(tmp_path):
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        (dict(params={"uncertainty_penalty": 1.0}, methods=["mi", "none"]), "which --methods mi none sets"),
+        (dict(params={"uncertainty_penalty": 1.0}), "which --methods mi maple sets: .* may come from --sweep"),
+        (dict(sweep=[{"uncertainty_penalty": 1.0}], methods=["maple", "none"]), "which --methods none sets"),
         (dict(params={"seed": 3}), "which the benchmark sets itself"),
         (dict(params={"n_model": 3}), "not an argument of MoDAP"),
         (dict(sweep=[{"diversity_regularizer": "mi"}]), "which --methods mi maple sets"),
@@ -271,11 +285,16 @@ def test_sweep_report_mixed_sweeps(tmp_path, monkeypatch):
     results = [fake_result("maple", 0, [0.0, 3.0 * penalty], {"uncertainty_penalty": penalty}) for penalty in (1.0, 2.5)]
     results += [fake_result("none", 0, [0.0, 4.0], {"rollout_horizon": horizon}) for horizon in (None, 50)]
     results.append(fake_result("none", 0, [0.0, 5.0], {}))  # the unswept reference
-    panels = []
+    panels, tick_labels = [], []
     monkeypatch.setattr(Axes, "errorbar", lambda self, xs, means, **kwargs: panels.append((list(xs), list(means))))
+    set_labels = Axes.set_xticklabels
+    monkeypatch.setattr(
+        Axes, "set_xticklabels", lambda self, labels, **kwargs: tick_labels.append(labels) or set_labels(self, labels)
+    )
     paths = write_reports(results, str(tmp_path))
     assert os.path.basename(paths[-1]) == "sweep.png"
     assert panels == [
         ([1.0, 2.5], [3.0, 7.5]),  # maple's penalties on a numeric axis
         ([0, 1], [4.0, 4.0]),  # none's horizons None and 50 at evenly spaced ticks
     ]
+    assert tick_labels == [["None", "50"]]

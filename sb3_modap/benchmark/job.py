@@ -212,9 +212,19 @@ class BenchmarkEvalCallback(EvalCallback):
         returns, lengths = evaluate_policy(
             self.model, self.eval_env, self.n_eval_episodes, deterministic=True, return_episode_rewards=True
         )
-        self.on_evaluation(
-            self.model.num_timesteps, [float(r) for r in returns], [int(n) for n in lengths]  # type: ignore[union-attr]
-        )
+        returns, lengths = [float(r) for r in returns], [int(n) for n in lengths]  # type: ignore[union-attr]
+        # in SB3's evaluations.npz too, as EvalCallback writes it
+        self.evaluations_timesteps.append(self.model.num_timesteps)
+        self.evaluations_results.append(returns)
+        self.evaluations_length.append(lengths)
+        if self.log_path is not None:
+            np.savez(
+                self.log_path,
+                timesteps=self.evaluations_timesteps,
+                results=self.evaluations_results,
+                ep_lengths=self.evaluations_length,
+            )
+        self.on_evaluation(self.model.num_timesteps, returns, lengths)
         self.eval_s += time.time() - start
 
 
@@ -330,7 +340,7 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
     callback.evaluations_timesteps = [point["step"] for point in curve]
     callback.evaluations_results = [point["returns"] for point in curve]
     # points written before 0.2.0 have no lengths: 0 marks them unknown
-    callback.evaluations_length = [point.get("lengths", [0] * len(point["returns"])) for point in curve]
+    callback.evaluations_length = [point.setdefault("lengths", [0] * len(point["returns"])) for point in curve]
     callback.eval_env.seed(spec.seed)
     if model.num_timesteps < spec.steps:
         model.learn(

@@ -225,8 +225,9 @@ def build_suite(
     The jobs of a suite and the ensembles they share, in order (dataset, sweep point, method, seed).
 
     Settings are layered: the protocol's, then ``params``, then the sweep point, then the method's (a key the
-    method sets may not come from ``params`` or the sweep). Where ``n_models`` exceeds ``n_init_models`` and
-    ``n_init_models`` was not given, ``n_init_models = n_models + 2`` (the paper's 5 of 7).
+    method sets may not come from ``params`` or the sweep, except a key of :data:`METHOD_TUNABLE`, which the sweep
+    may set: the method's value is then only its default, and the sweep point names the job). Where ``n_models``
+    exceeds ``n_init_models`` and ``n_init_models`` was not given, ``n_init_models = n_models + 2`` (the paper's 5 of 7).
 
     :param datasets: Minari dataset ids
     :param methods: keys of :data:`METHODS`
@@ -263,11 +264,18 @@ def build_suite(
     for name, value in (("steps", steps), ("eval_freq", eval_freq), ("eval_episodes", eval_episodes)):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be a positive integer, got {value!r}")
-    method_keys = {key for method in methods for key in METHODS[method] if key not in METHOD_TUNABLE.get(method, ())}
     for origin, overrides in [("-params", params), *(("--sweep", point) for point in points)]:
-        clash = sorted(method_keys & set(overrides))
+        # a tunable key only from the sweep, whose point labels the jobs: from -params it would hide in "MoDAP (mi)"
+        fixing = {
+            method: sorted(key for key in METHODS[method] if key in overrides
+                           and (origin == "-params" or key not in METHOD_TUNABLE.get(method, ())))
+            for method in methods
+        }  # fmt: skip
+        clash = sorted({key for keys in fixing.values() for key in keys})
         if clash:
-            raise ValueError(f"{origin} sets {clash}, which --methods {' '.join(methods)} sets: drop it or add a method")
+            owners = " ".join(method for method in methods if fixing[method])
+            hint = " (a method's penalty may come from --sweep)" if origin == "-params" else ""
+            raise ValueError(f"{origin} sets {clash}, which --methods {owners} sets: drop it or add a method{hint}")
 
     jobs: list[JobSpec] = []
     ensembles: dict[str, EnsembleSpec] = {}
