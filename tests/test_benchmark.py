@@ -164,6 +164,16 @@ def test_failure_isolation_and_shared_ensemble(dataset, tmp_path, monkeypatch, c
     assert fits == [3] and ensemble.stat().st_mtime == mtime
     assert "2 finished (skipped), 0 to resume from a checkpoint, 2 to start" in capsys.readouterr().out
 
+    # another method into the same folder: the table keeps the earlier runs' rows, suite.json every command
+    more = ["--datasets", dataset.spec.dataset_id, "--methods", "maple", "--seeds", "0"]
+    assert main([*more, "--results", str(results), "--no-ray", *SHORT]) == 0
+    assert "the reports also cover 2 finished jobs of earlier runs" in capsys.readouterr().out
+    table = (results / "table.md").read_text()
+    for label in ("MoDAP (mi)", "frozen models (none)", "MAPLE-mode (maple)"):
+        assert f"| `{dataset.spec.dataset_id}` | {label} |" in table
+    runs = json.loads((results / "suite.json").read_text())["runs"]
+    assert [run["args"]["methods"] for run in runs] == [["mi", "none"], ["mi", "none"], ["maple"]]
+
 
 def test_build_suite_grid_and_ensembles(tmp_path):
     sweep = parse_sweep(["n_models=5,10,20", "rollout_length=1,5"])

@@ -22,7 +22,7 @@ import os
 import sys
 import time
 
-from sb3_modap.benchmark.report import dataset_scores, write_reports
+from sb3_modap.benchmark.report import dataset_scores, folder_results, write_reports
 from sb3_modap.benchmark.runner import run_suite
 from sb3_modap.benchmark.spec import METHODS, PROTOCOLS, build_suite, parse_sweep
 
@@ -103,22 +103,23 @@ def main(argv: list[str] | None = None) -> int:
         for job in jobs:
             print(f"job {job.job_id}: {job.steps} steps, {job.kwargs}")
         return 0
-    from sb3_modap.benchmark.job import write_json
+    from sb3_modap.benchmark.job import read_json, write_json
 
-    write_json(
-        os.path.join(args.results, "suite.json"),
-        {
-            "argv": sys.argv if argv is None else argv,
-            "args": vars(args),
-            "started": time.time(),
-            "jobs": [j.job_id for j in jobs],
-        },
-    )
+    # every command run into this folder, oldest first (a suite.json of one run, as 0.2.0 wrote it, becomes the first)
+    suite_path = os.path.join(args.results, "suite.json")
+    previous = read_json(suite_path) or {}
+    runs = previous.get("runs", [previous] if previous else [])
+    run = {"argv": sys.argv if argv is None else argv, "args": vars(args), "started": time.time()}
+    write_json(suite_path, {"runs": [*runs, {**run, "jobs": [j.job_id for j in jobs]}]})
     results = run_suite(
         jobs, ensembles, use_ray=not args.no_ray, address=args.address, cpus_per_job=args.cpus_per_job,
         gpus_per_job=args.gpus_per_job, num_cpus=args.num_cpus, progress_interval=args.progress_interval,
     )  # fmt: skip
-    for path in write_reports(results, args.results, dataset_scores(args.datasets)):
+    # the folder's reports cover every finished job in it, this command's and earlier ones' (other methods, sweeps)
+    reported = folder_results(args.results, results)
+    if len(reported) > len(results):
+        print(f"[benchmark] the reports also cover {len(reported) - len(results)} finished jobs of earlier runs here")
+    for path in write_reports(reported, args.results, dataset_scores([r["dataset"] for r in reported if "dataset" in r])):
         print(f"[benchmark] wrote {path}")
     with open(os.path.join(args.results, "table.md")) as file:
         print(file.read(), end="")

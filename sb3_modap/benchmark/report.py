@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import glob
 import os
 from collections import defaultdict
 from typing import Any
@@ -213,6 +214,26 @@ def plot_sweep(results: list[dict[str, Any]], path: str) -> bool:
         axis.legend(fontsize="small")
     figure.savefig(path, dpi=120)
     return True
+
+
+def folder_results(results_dir: str, results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """
+    ``results`` and the finished jobs of earlier runs in the same results folder (their JSON under ``jobs/``), so
+    that a folder's reports describe all of it, not only its last command.
+
+    :param results_dir: the suite's results folder
+    :param results: this run's job results
+    :return: ``results`` followed by the other finished jobs, in file order
+    """
+    from sb3_modap.benchmark.job import read_json
+
+    ours = {result.get("job_id") for result in results}
+    earlier = []
+    for path in sorted(glob.glob(os.path.join(results_dir, "jobs", "*.json"))):
+        result = read_json(path)
+        if result is not None and result.get("status") == "done" and result.get("job_id") not in ours:
+            earlier.append(result)
+    return [*results, *earlier]
 
 
 def write_reports(results: list[dict[str, Any]], results_dir: str, data_scores: dict[str, float] | None = None) -> list[str]:
