@@ -59,9 +59,9 @@ METHODS: dict[str, dict[str, Any]] = {
     "none": dict(diversity_regularizer=None, uncertainty_penalty=0.0),  # frozen models, no penalty (the ablation)
     "maple": dict(diversity_regularizer=None, uncertainty_penalty=0.25),  # MAPLE: frozen models, MOPO-style penalty
 }
-# of those, the ones that are a method's hyperparameter rather than its definition: -params / --sweep may set them
-# (MAPLE's penalty coefficient, as MOPO's lambda is swept; MoDAP's is 0 in the paper, a penalty on top is an
-# ablation), e.g. --methods maple --sweep uncertainty_penalty=0.25,1.0
+# of those, the ones that are a method's hyperparameter rather than its definition: --sweep may set them, and its
+# point then names the jobs (MAPLE's penalty coefficient, as MOPO's lambda is swept; MoDAP's is 0 in the paper, a
+# penalty on top is an ablation), e.g. --methods maple --sweep uncertainty_penalty=0.25,1.0
 METHOD_TUNABLE: dict[str, frozenset[str]] = {
     "maple": frozenset({"uncertainty_penalty"}),
     "mi": frozenset({"uncertainty_penalty"}),
