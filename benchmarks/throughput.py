@@ -9,7 +9,10 @@ Hopper-sized data: obs 11, action 3), on synthetic data, one process:
 - **model update**: one iteration's ``L_MLE + lambda L_div`` steps at the defaults (MoDAP) and the frozen-model
   probe (MAPLE-mode);
 - **iteration** (``rollout_freq`` SAC updates + rollouts + model update) of MoDAP against MAPLE-mode, from the parts,
-  and the projected hours for 1M updates.
+  and the projected hours for 1M updates;
+- **roofline**: the matrix-product FLOPs of each part (torch.profiler's count) against the FLOP/s of one large
+  matrix product of that part's main shape, timed in the same run: how far the part is from the hardware's own
+  limit, so the fastest any implementation of the same computation could run.
 
     python benchmarks/throughput.py [--device cpu|cuda] [--quick]
 
@@ -33,6 +36,7 @@ import torch as th
 from minari.data_collector import EpisodeBuffer
 from stable_baselines3.common.logger import configure
 from torch import nn
+from torch.profiler import ProfilerActivity, profile
 
 from sb3_modap import MoDAP
 from sb3_modap.common.rollout import model_rollout
@@ -157,6 +161,22 @@ def per_call(fn: Callable[[], Any], calls: int, device: th.device) -> float:
     return (time.perf_counter() - start) / calls
 
 
+def matmul_flops(fn: Callable[[], Any], device: th.device) -> float:
+    """FLOPs of the matrix products (mm, addmm, bmm, baddbmm, the GRU's) of one call of ``fn``, as torch.profiler counts."""
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    with profile(activities=activities, with_flops=True) as prof:
+        fn()
+    return float(sum(event.flops for event in prof.key_averages()))
+
+
+def matmul_peak(members: int, rows: int, inner: int, cols: int, device: th.device, seconds: float = 1.0) -> float:
+    """FLOP/s of ``(members, rows, inner) @ (members, inner, cols)`` products, best of three timings of ``seconds``."""
+    a, b = th.randn(members, rows, inner, device=device), th.randn(members, inner, cols, device=device)
+    th.bmm(a, b)
+    calls = max(int(seconds / max(per_call(lambda: th.bmm(a, b), 3, device), 1e-6)), 1)
+    return 2.0 * members * rows * inner * cols / min(per_call(lambda: th.bmm(a, b), calls, device) for _ in range(3))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
@@ -212,6 +232,30 @@ def main() -> None:
         timings["fit_epoch"].append(per_call(lambda: fit_ensemble.fit(data, seed=0), 1, device) / (0.8 * n_fit))
         timings["reference_fit_epoch"].append(per_call(lambda: reference_fit_epoch(fit_ensemble, data), 1, device) / n_fit)
     best = {key: min(values) for key, values in timings.items()}  # the least disturbed repeat on a shared machine
+    # roofline: FLOPs counted once, apart from the timings (the profiler slows what it watches)
+    starts = modap.real_buffer.sample(rollout_starts)
+    flops = {
+        "modap_sac": matmul_flops(lambda: modap.train(1, batch), device),
+        "plain_sac": matmul_flops(lambda: reference.update(*plain_inputs), device),
+        "rollout": matmul_flops(lambda: model_rollout(modap.policy, modap.dynamics, starts, k, modap._termination), device),
+        # per training sample, as the timings
+        "fit_epoch": matmul_flops(lambda: fit_ensemble.fit(data, seed=0), device) / (0.8 * n_fit),
+        "reference_fit_epoch": matmul_flops(lambda: reference_fit_epoch(fit_ensemble, data), device) / n_fit,
+    }
+    width, dynamics_width = net_arch[0], settings["dynamics_kwargs"]["net_arch"][0]  # type: ignore[index]
+    chunk = 4096 if device.type == "cpu" else rollout_starts
+    peak_shapes = {
+        "sac": (1, batch * (k + 1), width, width),
+        "fit": (fit_ensemble.n_init_models, fit_ensemble.batch_size, dynamics_width, dynamics_width),
+        "rollout": (modap.dynamics.n_models, chunk, dynamics_width, dynamics_width),
+    }
+    peaks = {name: matmul_peak(*shape, device) for name, shape in peak_shapes.items()}
+    # the fastest each part could run if every FLOP ran at its peak and nothing else took time
+    fastest = {
+        "sac": peaks["sac"] / flops["modap_sac"],
+        "fit": peaks["fit"] / flops["fit_epoch"],
+        "rollout": peaks["rollout"] / (flops["rollout"] / (rollout_starts * k)),
+    }
     freq = modap.rollout_freq
     iteration = {
         "MoDAP": freq * best["modap_sac"] + best["rollout"] + best["mi_update"],
@@ -223,6 +267,7 @@ def main() -> None:
                       rollout_batch_size=rollout_starts, rollout_freq=freq, model_update_steps=modap.model_update_steps,
                       diversity_batch_size=modap.diversity_batch_size),
         "seconds": best, "all_seconds": timings, "iteration_seconds": iteration,
+        "matmul_flops": flops, "peak_flops_per_s": peaks, "peak_shapes": peak_shapes, "fastest_possible": fastest,
     }  # fmt: skip
     sac_ratio = best["plain_sac"] / best["modap_sac"]
     lines = [
@@ -244,6 +289,40 @@ def main() -> None:
         f"| 1M updates (hours) | {1e6 / freq * iteration['MoDAP'] / 3600:.1f} | "
         f"{1e6 / freq * iteration['MAPLE-mode'] / 3600:.1f} | |",
     ]
+    rollout_rate = rollout_starts * k / best["rollout"]
+
+    def shape(name: str) -> str:
+        members, rows, inner, cols = peak_shapes[name]
+        return f"{members} x ({rows}x{inner} @ {inner}x{cols})"
+
+    def row(label: str, name: str, peak: str, seconds: float, bound: str = "", target: str = "") -> str:
+        achieved = flops[name] / seconds
+        return (
+            f"| {label} | {flops[name] / 1e9:.4g} | {achieved / 1e9:.1f} | {peaks[peak] / 1e9:.1f} ({shape(peak)}) | "
+            f"{achieved / peaks[peak]:.0%} | {bound} | {target} |"
+        )
+
+    lines += [
+        "",
+        "Roofline: matrix-product FLOPs of each call (torch.profiler's count) against the FLOP/s of one large product of",
+        "the part's main shape, timed in this run. *Fastest possible*: every FLOP at that peak and nothing else taking",
+        "time, a bound on any implementation of the same computation.",
+        "",
+        "| part | matmul GFLOP per call | achieved GFLOP/s | peak GFLOP/s (shape) | share of peak | "
+        "fastest possible, and its ratio to the reference | target |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        row("SAC update, MoDAP", "modap_sac", "sac", best["modap_sac"],
+            bound=f"{fastest['sac']:.1f} updates/s: {fastest['sac'] * best['plain_sac']:.2f}x the plain update",
+            target="1.5x"),
+        row("SAC update, plain torch", "plain_sac", "sac", best["plain_sac"]),
+        row("ensemble training, per sample (`fit` epoch)", "fit_epoch", "fit", best["fit_epoch"],
+            bound=f"{fastest['fit']:,.0f} samples/s: {fastest['fit'] * best['reference_fit_epoch']:.2f}x 0.1.0's loop",
+            target="1.5x"),
+        row("ensemble training, per sample (0.1.0's loop)", "reference_fit_epoch", "fit", best["reference_fit_epoch"]),
+        row(f"rollouts, {rollout_starts} starts x {k}", "rollout", "rollout", best["rollout"],
+            bound=f"{fastest['rollout']:,.0f} transitions/s: {fastest['rollout'] / rollout_rate:.2f}x today's",
+            target="2x"),
+    ]  # fmt: skip
     table = "\n".join(lines) + "\n"
     print(table)
     suffix = ("_quick" if quick else "") + ("_cuda" if device.type == "cuda" else "")

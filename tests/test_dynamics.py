@@ -74,16 +74,16 @@ def fitted(linear_data: OfflineData) -> tuple[DynamicsEnsemble, dict, list[th.Te
     th.manual_seed(0)
     ensemble = small_ensemble()
     calls: list[th.Tensor] = []
-    original = ensemble.holdout_losses
+    original = ensemble.holdout_errors
 
-    def recording_holdout_losses(*args):
-        mse = original(*args)
-        calls.append(mse.clone())
-        return mse
+    def recording_holdout_errors(*args):
+        errors = original(*args)
+        calls.append(errors.clone())
+        return errors
 
-    ensemble.holdout_losses = recording_holdout_losses  # type: ignore[method-assign]
+    ensemble.holdout_errors = recording_holdout_errors  # type: ignore[method-assign]
     info = ensemble.fit(linear_data, seed=0)
-    del ensemble.holdout_losses
+    del ensemble.holdout_errors
     return ensemble, info, calls
 
 
@@ -131,14 +131,21 @@ def test_log_prob_of_true_transitions_matches_true_density(fitted) -> None:
 
 def test_fit_keeps_each_members_best_weights(fitted, linear_data: OfflineData) -> None:
     ensemble, info, calls = fitted
-    per_epoch = th.stack(calls)  # (1 + epochs, n_init_models): before training, then after every epoch
-    assert len(per_epoch) == info["epochs"] + 1
+    # (1 + epochs, n_init_models, obs_dim + 1): before training, then after every epoch, and no pass after the last
+    per_epoch_by_dim = th.stack(calls)
+    assert len(per_epoch_by_dim) == info["epochs"] + 1
+    per_epoch = per_epoch_by_dim.mean(-1)
     best = per_epoch.min(0).values
     np.testing.assert_allclose(info["holdout_mse"], best.numpy(), rtol=1e-6)
     np.testing.assert_allclose(ensemble.holdout_mse.numpy(), best.numpy(), rtol=1e-6)
     # the weights left in the ensemble are those best epochs' weights
     holdout = ensemble._tensors(linear_data, ensemble.holdout_indices)
     np.testing.assert_allclose(ensemble.holdout_losses(*holdout).numpy(), best.numpy(), rtol=1e-4)
+    # the stored per-dimension errors are each member's best epoch's, as measured again on the kept weights
+    best_epoch = per_epoch.argmin(0)
+    expected_by_dim = per_epoch_by_dim[best_epoch, th.arange(len(best_epoch))]
+    np.testing.assert_allclose(ensemble.holdout_mse_by_dim.numpy(), expected_by_dim.numpy(), rtol=1e-6)
+    np.testing.assert_allclose(ensemble.holdout_mse_by_dim.numpy(), ensemble.holdout_errors(*holdout).numpy(), rtol=1e-4)
     # early stopping: no 1% improvement of any member in the last max_epochs_since_update epochs (unless capped)
     if info["epochs"] < ensemble.max_epochs:
         before = per_epoch[: -ensemble.max_epochs_since_update].min(0).values

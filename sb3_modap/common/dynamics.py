@@ -510,7 +510,9 @@ class DynamicsEnsemble(nn.Module):
         train_targets = self.normalize_target(train_obs, train_next_obs, train_rewards)
         n_train = len(train_idx)
 
-        best_mse = self.holdout_losses(*holdout)
+        # per-dimension errors of each member's best epoch, kept as they are measured: no pass over the holdout at the end
+        best_errors = self.holdout_errors(*holdout)
+        best_mse = best_errors.mean(-1)
         best_state = copy.deepcopy(self.state_dict())
         reference_mse = best_mse.clone()
         epochs_since_update, epoch = 0, 0
@@ -530,13 +532,15 @@ class DynamicsEnsemble(nn.Module):
                 step_losses.append(loss.detach())  # on the device: one synchronisation per epoch
             losses = [th.stack(step_losses).mean().item()]
             epoch += 1
-            mse = self.holdout_losses(*holdout)
+            errors = self.holdout_errors(*holdout)
+            mse = errors.mean(-1)
             # each member keeps the weights of its lowest holdout MSE so far; only a 1% improvement resets the
             # early-stopping count (MBPO's rule), measured from the last such epoch
             improved = mse < best_mse
             if improved.any():
                 self._keep_best(best_state, improved)
                 best_mse = th.where(improved, mse, best_mse)
+                best_errors = th.where(improved.unsqueeze(-1), errors, best_errors)
             significant = (reference_mse - mse) / reference_mse.clamp_min(1e-12) > 0.01
             if significant.any():
                 reference_mse = th.where(significant, mse, reference_mse)
@@ -554,7 +558,7 @@ class DynamicsEnsemble(nn.Module):
         bar.close()
         self.load_state_dict(best_state)
         self.holdout_mse.copy_(best_mse)
-        self.holdout_mse_by_dim.copy_(self.holdout_errors(*holdout))
+        self.holdout_mse_by_dim.copy_(best_errors)
         self.elite_indices.copy_(th.argsort(best_mse)[: self.n_models])
         self.fitted.fill_(True)
         self.eval()
