@@ -32,6 +32,13 @@ errors against the real env, early in the episode and over its last steps, besid
     python benchmarks/learning_diagnostics.py policy-states --model JOB/model.zip --env Hopper-v5 \
         --dataset local/hopper/medium-v0 --out logs/diag/states.json
 
+``pose``  one observation dimension (``--obs-index``, e.g. HalfCheetah's body pitch, 1) on the data and along a
+trained policy's deterministic episodes: its mean and the fraction beyond ``--threshold`` in absolute value (pitch
+beyond pi/2: the body upside down), with the squared action norm and ``--velocity-index`` (the forward velocity)::
+
+    python benchmarks/learning_diagnostics.py pose --model JOB/model.zip --env HalfCheetah-v5 \
+        --dataset local/halfcheetah/medium-v0 --obs-index 1 --threshold 1.5708 --velocity-index 8 --out pose.json
+
 ``replay``  check b on a trained policy: its model rollouts from dataset states, ``--replay-lengths`` steps long,
 replayed in MuJoCo with the same actions from the same starts (reward per step, falls the models miss)::
 
@@ -558,6 +565,43 @@ def cmd_policy_states(args: argparse.Namespace) -> None:
         json.dump(out, f, indent=1)
 
 
+def pose_summary(observations: np.ndarray, actions: np.ndarray, args: argparse.Namespace) -> dict[str, float]:
+    """Mean of ``--obs-index``, its share beyond ``--threshold`` in absolute value, the actions and the velocity."""
+    value = observations[:, args.obs_index]
+    return {
+        "mean": float(value.mean()),
+        "beyond_threshold": float((np.abs(value) > args.threshold).mean()),
+        "action_sq_norm": float((actions**2).sum(-1).mean()),
+        "velocity_mean": float(observations[:, args.velocity_index].mean()),
+    }
+
+
+def cmd_pose(args: argparse.Namespace) -> None:
+    model = MoDAP.load(args.model, device="cpu")
+    data = load_offline_data(args.dataset)
+    out: dict[str, Any] = {"model": args.model, "obs_index": args.obs_index, "threshold": args.threshold}
+    out["data"] = pose_summary(data.observations, data.actions, args)
+    env = gym.make(args.env)
+    episodes = []
+    for episode in range(args.eval_episodes):
+        obs, _ = env.reset(seed=10_000 + episode)
+        state, start, done = None, np.ones(1, dtype=bool), False
+        observations, actions = [], []
+        while not done:
+            action, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
+            start = np.zeros(1, dtype=bool)
+            obs, _, terminated, truncated, _ = env.step(action)
+            observations.append(obs)
+            actions.append(np.asarray(action, dtype=np.float64))
+            done = terminated or truncated
+        episodes.append(pose_summary(np.array(observations), np.array(actions), args))
+    out["policy"] = {key: float(np.mean([e[key] for e in episodes])) for key in episodes[0]}
+    out["policy_episodes"] = episodes
+    print(json.dumps({k: out[k] for k in ("data", "policy")}, indent=1))
+    with open(args.out, "w") as f:
+        json.dump(out, f, indent=1)
+
+
 def cmd_replay(args: argparse.Namespace) -> None:
     """:func:`replay_check` on a trained model, at each of ``--replay-lengths``."""
     th.manual_seed(args.seed)
@@ -574,7 +618,7 @@ def cmd_replay(args: argparse.Namespace) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("command", choices=["pretrain", "train", "falls", "policy-states", "replay"])
+    parser.add_argument("command", choices=["pretrain", "train", "falls", "policy-states", "replay", "pose"])
     parser.add_argument("--model", default=None, help="policy-states: a trained MoDAP zip")
     parser.add_argument("--replay-lengths", type=int, nargs="+", default=[5, 50], help="replay: rollout lengths")
     parser.add_argument("--last-steps", type=int, default=20, help="policy-states: the episodes' last steps scored apart")
@@ -614,13 +658,16 @@ def main() -> None:
     parser.add_argument("--out", default="logs/diag/run.json")
     parser.add_argument("--save-policy", default=None)
     parser.add_argument("--verbose", action="store_true")
+    parser.add_argument("--obs-index", type=int, default=1, help="pose: the observation dimension (HalfCheetah's pitch)")
+    parser.add_argument("--threshold", type=float, default=np.pi / 2, help="pose: the |value| counted beyond")
+    parser.add_argument("--velocity-index", type=int, default=8, help="pose: the forward velocity (HalfCheetah's)")
     args = parser.parse_args()
-    if args.command in ("policy-states", "replay") and args.model is None:
+    if args.command in ("policy-states", "replay", "pose") and args.model is None:
         parser.error(f"{args.command} needs --model, the zip of a trained MoDAP (a benchmark job's model.zip)")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     commands = {
         "pretrain": cmd_pretrain, "train": cmd_train, "falls": cmd_falls, "policy-states": cmd_policy_states,
-        "replay": cmd_replay,
+        "replay": cmd_replay, "pose": cmd_pose,
     }  # fmt: skip
     commands[args.command](args)
 
