@@ -34,7 +34,8 @@ errors against the real env, early in the episode and over its last steps, besid
 
 ``pose``  one observation dimension (``--obs-index``, e.g. HalfCheetah's body pitch, 1) on the data and along a
 trained policy's deterministic episodes: its mean and the fraction beyond ``--threshold`` in absolute value (pitch
-beyond pi/2: the body upside down), with the squared action norm and ``--velocity-index`` (the forward velocity)::
+beyond pi/2: the body upside down), with the squared action norm and ``--velocity-index`` (the forward velocity);
+for the data also how many episodes never go beyond it, and the first step at which the others do::
 
     python benchmarks/learning_diagnostics.py pose --model JOB/model.zip --env HalfCheetah-v5 \
         --dataset local/halfcheetah/medium-v0 --obs-index 1 --threshold 1.5708 --velocity-index 8 --out pose.json
@@ -581,6 +582,20 @@ def cmd_pose(args: argparse.Namespace) -> None:
     data = load_offline_data(args.dataset)
     out: dict[str, Any] = {"model": args.model, "obs_index": args.obs_index, "threshold": args.threshold}
     out["data"] = pose_summary(data.observations, data.actions, args)
+    # the step at which each episode of the data first goes beyond the threshold (-1: never)
+    first = []
+    for start, length in zip(data.episode_starts, data.episode_lengths):
+        beyond = np.abs(data.observations[start : start + length, args.obs_index]) > args.threshold
+        first.append(int(np.argmax(beyond)) if beyond.any() else -1)
+    crossed = [step for step in first if step >= 0]
+    out["data"]["episodes"] = len(first)
+    out["data"]["episodes_never_beyond"] = len(first) - len(crossed)
+    if crossed:
+        out["data"]["first_step_beyond"] = {
+            "min": int(min(crossed)),
+            "median": float(np.median(crossed)),
+            "max": int(max(crossed)),
+        }
     env = gym.make(args.env)
     episodes = []
     for episode in range(args.eval_episodes):
