@@ -40,6 +40,13 @@ for the data also how many episodes never go beyond it, and the first step at wh
     python benchmarks/learning_diagnostics.py pose --model JOB/model.zip --env HalfCheetah-v5 \
         --dataset local/halfcheetah/medium-v0 --obs-index 1 --threshold 1.5708 --velocity-index 8 --out pose.json
 
+``critic``  a trained policy's critics: Q(s, a_data) on ``--replay-starts`` dataset transitions against the data's
+Monte-Carlo discounted return, Q(s_0, pi(s_0)) at the env's start against the actual discounted return of
+``--eval-episodes`` deterministic episodes (with their lengths and how they ended), and the entropy coefficient::
+
+    python benchmarks/learning_diagnostics.py critic --model JOB/model.zip --env Walker2d-v5 \
+        --dataset local/walker2d/medium-v0 --replay-starts 2000 --eval-episodes 2 --out critic.json
+
 ``replay``  check b on a trained policy: its model rollouts from dataset states, ``--replay-lengths`` steps long,
 replayed in MuJoCo with the same actions from the same starts (reward per step, falls the models miss)::
 
@@ -631,9 +638,26 @@ def cmd_replay(args: argparse.Namespace) -> None:
         json.dump(out, f, indent=1)
 
 
+def cmd_critic(args: argparse.Namespace) -> None:
+    """A trained policy's critics against the returns they estimate, on the data and at the env's start."""
+    th.manual_seed(args.seed)
+    model = MoDAP.load(args.model, device="cpu", dataset=args.dataset)
+    model.set_dataset(args.dataset)  # offline_data for the Monte-Carlo returns
+    returns, exact = discounted_reward_to_go(model, model.gamma)
+    exact_idx = np.flatnonzero(exact)
+    idx = np.random.default_rng(args.seed).choice(exact_idx, min(args.replay_starts, len(exact_idx)), replace=False)
+    with th.no_grad():
+        out: dict[str, Any] = {"model": args.model, "transitions": len(idx), **q_on_real(model, idx, returns)}
+    out["ent_coef"] = float(model.ent_coef_tensor if model.log_ent_coef is None else th.exp(model.log_ent_coef.detach()))
+    out["episodes"] = evaluate(model, args.env, args.eval_episodes, args.seed)
+    print(json.dumps(out, indent=1))
+    with open(args.out, "w") as f:
+        json.dump(out, f, indent=1)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("command", choices=["pretrain", "train", "falls", "policy-states", "replay", "pose"])
+    parser.add_argument("command", choices=["pretrain", "train", "falls", "policy-states", "replay", "pose", "critic"])
     parser.add_argument("--model", default=None, help="policy-states: a trained MoDAP zip")
     parser.add_argument("--replay-lengths", type=int, nargs="+", default=[5, 50], help="replay: rollout lengths")
     parser.add_argument("--last-steps", type=int, default=20, help="policy-states: the episodes' last steps scored apart")
@@ -677,12 +701,12 @@ def main() -> None:
     parser.add_argument("--threshold", type=float, default=np.pi / 2, help="pose: the |value| counted beyond")
     parser.add_argument("--velocity-index", type=int, default=8, help="pose: the forward velocity (HalfCheetah's)")
     args = parser.parse_args()
-    if args.command in ("policy-states", "replay", "pose") and args.model is None:
+    if args.command in ("policy-states", "replay", "pose", "critic") and args.model is None:
         parser.error(f"{args.command} needs --model, the zip of a trained MoDAP (a benchmark job's model.zip)")
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     commands = {
         "pretrain": cmd_pretrain, "train": cmd_train, "falls": cmd_falls, "policy-states": cmd_policy_states,
-        "replay": cmd_replay, "pose": cmd_pose,
+        "replay": cmd_replay, "pose": cmd_pose, "critic": cmd_critic,
     }  # fmt: skip
     commands[args.command](args)
 

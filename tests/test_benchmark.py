@@ -227,6 +227,12 @@ def test_build_suite_errors(tmp_path, kwargs, message):
         build_suite(["a/b/c-v0"], methods, [0], str(tmp_path), **kwargs)
 
 
+def test_parse_sweep_keeps_commas_inside_brackets():
+    grid = parse_sweep(["policy_kwargs={'net_arch': [64, 64]},{'net_arch': [32]}", "target_update_interval=1,2"])
+    assert [point["policy_kwargs"]["net_arch"] for point in grid] == [[64, 64], [64, 64], [32], [32]]
+    assert [point["target_update_interval"] for point in grid] == [1, 2, 1, 2]
+
+
 def test_parse_sweep_errors():
     with pytest.raises(ValueError, match="key=v1,v2"):
         parse_sweep(["n_models"])
@@ -294,6 +300,7 @@ def test_sweep_report_mixed_sweeps(tmp_path, monkeypatch):
     # one folder, two sweeps over different keys, one of them with a non-numeric value: a panel each
     results = [fake_result("maple", 0, [0.0, 3.0 * penalty], {"uncertainty_penalty": penalty}) for penalty in (1.0, 2.5)]
     results += [fake_result("none", 0, [0.0, 4.0], {"rollout_horizon": horizon}) for horizon in (None, 50)]
+    results += [fake_result("mi", 0, [0.0, size], {"net_arch": [size]}) for size in (32, 64)]  # unhashable values
     results.append(fake_result("none", 0, [0.0, 5.0], {}))  # the unswept reference
     panels, tick_labels = [], []
     monkeypatch.setattr(Axes, "errorbar", lambda self, xs, means, **kwargs: panels.append((list(xs), list(means))))
@@ -306,5 +313,6 @@ def test_sweep_report_mixed_sweeps(tmp_path, monkeypatch):
     assert panels == [
         ([1.0, 2.5], [3.0, 7.5]),  # maple's penalties on a numeric axis
         ([0, 1], [4.0, 4.0]),  # none's horizons None and 50 at evenly spaced ticks
+        ([0, 1], [32.0, 64.0]),  # mi's lists, by their text
     ]
-    assert tick_labels == [["None", "50"]]
+    assert tick_labels == [["None", "50"], ["[32]", "[64]"]]

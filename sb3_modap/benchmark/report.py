@@ -168,6 +168,11 @@ def plot_curves(results: list[dict[str, Any]], path: str, data_scores: dict[str,
     figure.savefig(path, dpi=120)
 
 
+def _axis_value(value: Any) -> Any:
+    """A swept value as a key of the plot's axis: lists and dicts (``net_arch=[64,64]``) by their text."""
+    return str(value) if isinstance(value, (list, dict)) else value
+
+
 def plot_sweep(results: list[dict[str, Any]], path: str) -> bool:
     """
     ``sweep.png`` (the paper's Fig. 1): final score (mean ± std over seeds) against the rollout length ``k``, one
@@ -192,7 +197,7 @@ def plot_sweep(results: list[dict[str, Any]], path: str) -> bool:
         for r in done:
             if (r["dataset"], r["method"], tuple(r["point"])) == (dataset, method, keys):
                 label = " ".join(f"{key}={r['point'][key]}" for key in line_keys) or method
-                lines[label][r["point"][x_key]].append(
+                lines[label][_axis_value(r["point"][x_key])].append(
                     r["final_score"] if r.get("final_score") is not None else r["final_return"]
                 )
         xs_all = list(dict.fromkeys(x for by_x in lines.values() for x in by_x))

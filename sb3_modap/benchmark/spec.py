@@ -97,11 +97,24 @@ def _literal(text: str) -> Any:
         return text  # a bare word: a string
 
 
+def _split_values(text: str) -> list[str]:
+    """``"1,[64,64],{'a': 1}"`` -> ``["1", "[64,64]", "{'a': 1}"]``: commas inside brackets belong to the value."""
+    values, depth, start = [], 0, 0
+    for position, char in enumerate(text):
+        depth += char in "([{"
+        depth -= char in ")]}"
+        if char == "," and depth == 0:
+            values.append(text[start:position])
+            start = position + 1
+    return [*values, text[start:]]
+
+
 def parse_sweep(items: list[str] | None) -> list[dict[str, Any]]:
     """
     The grid of ``--sweep key=v1,v2 key2=w1,w2``: every combination, in order (the last key varies fastest).
 
-    :param items: ``key=comma-separated values`` strings (values are Python literals, bare words are strings)
+    :param items: ``key=comma-separated values`` strings (values are Python literals, bare words are strings; a
+        list or dict keeps its commas: ``gradient_steps=1,2 net_arch=[64,64],[256,256]``)
     :return: one dict of overrides per grid point (``[{}]`` without a sweep)
     """
     if not items:
@@ -113,7 +126,7 @@ def parse_sweep(items: list[str] | None) -> list[dict[str, Any]]:
             raise ValueError(f"--sweep takes key=v1,v2,... items, got {item!r}")
         if key in axes:
             raise ValueError(f"--sweep gives {key!r} twice")
-        axes[key] = [_literal(value) for value in values.split(",")]
+        axes[key] = [_literal(value) for value in _split_values(values)]
     _check_keys(list(axes), "--sweep")
     return [dict(zip(axes, combination)) for combination in itertools.product(*axes.values())]
 
