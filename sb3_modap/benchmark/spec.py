@@ -114,7 +114,7 @@ def parse_sweep(items: list[str] | None) -> list[dict[str, Any]]:
     The grid of ``--sweep key=v1,v2 key2=w1,w2``: every combination, in order (the last key varies fastest).
 
     :param items: ``key=comma-separated values`` strings (values are Python literals, bare words are strings; a
-        list or dict keeps its commas: ``gradient_steps=1,2 net_arch=[64,64],[256,256]``)
+        list or dict keeps its commas: ``"policy_kwargs={'net_arch': [64]},{'net_arch': [256]}"``)
     :return: one dict of overrides per grid point (``[{}]`` without a sweep)
     """
     if not items:
