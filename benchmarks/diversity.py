@@ -47,7 +47,8 @@ RESULTS = Path(__file__).resolve().parent / "results"
 METHODS = {
     "none": lambda args: None,
     "mi_literal": lambda args: "mi_literal",  # Eq. 4 as written (0.1.0's "mi")
-    "mi": lambda args: MutualInformationRegularizer(temperature=args.temperature),  # the default scoring
+    # the default scoring
+    "mi": lambda args: MutualInformationRegularizer(rollout_length=args.mi_rollout_length, temperature=args.temperature),
 }
 
 
@@ -61,6 +62,10 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--diversity-coef", type=float, default=1.5)
     parser.add_argument("--temperature", type=float, default=1.0, help="of the default (epistemic) scoring")
+    parser.add_argument("--mi-rollout-length", type=int, default=None, help="k of the MI rollouts (default: --rollout-length)")
+    parser.add_argument("--rollout-length", type=int, default=5, help="k of the SAC segments")
+    parser.add_argument("--rollout-horizon", type=int, default=None, help="steps of each model rollout (a multiple of k)")
+    parser.add_argument("--diversity-starts", default="data", choices=["data", "model"], help="MoDAP's diversity_starts")
     parser.add_argument("--n-models", type=int, default=5)
     parser.add_argument("--n-init-models", type=int, default=7)
     parser.add_argument("--net-arch", type=int, nargs="+", default=[128, 128])
@@ -74,6 +79,11 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--n-points", type=int, default=5000, help="transitions per measurement")
     parser.add_argument("--policy-episodes", type=int, default=5, help="real-env episodes of the trained policy")
     parser.add_argument("--tag", default=None, help="suffix of the output files")
+    parser.add_argument(
+        "--ensemble",
+        default=None,
+        help="the pre-trained ensemble to start from (default: results/diversity_<tag>_ensemble.pt, made if absent)",
+    )
     return parser.parse_args()
 
 
@@ -119,15 +129,20 @@ def main() -> None:
     settings = dict(
         n_models=args.n_models,
         n_init_models=args.n_init_models,
+        rollout_length=args.rollout_length,
+        rollout_horizon=args.rollout_horizon,
         rollout_batch_size=args.rollout_batch_size,
         rollout_freq=args.rollout_freq,
         batch_size=128,
         model_update_steps=args.model_update_steps,
         diversity_batch_size=args.diversity_batch_size,
+        diversity_starts=args.diversity_starts,
         diversity_coef=args.diversity_coef,
         policy_kwargs=dict(net_arch=args.net_arch, gru_hidden_size=args.gru_hidden_size),
     )
-    ensemble_path = RESULTS / f"diversity_{tag}_ensemble.pt"
+    ensemble_path = Path(args.ensemble) if args.ensemble else RESULTS / f"diversity_{tag}_ensemble.pt"
+    if args.ensemble and not ensemble_path.exists():
+        raise SystemExit(f"--ensemble {args.ensemble}: no such file (leave it out to pre-train one)")
     if not ensemble_path.exists():
         pretrain = MoDAP(
             "MlpGruPolicy", env, dataset=args.dataset, seed=args.seed, verbose=1,

@@ -287,6 +287,43 @@ def test_custom_regularizer(dataset):
     assert "mean_logstd" in model.dynamics_stats
 
 
+def distance_to_nearest(points: th.Tensor, candidates: th.Tensor) -> th.Tensor:
+    """Each point's distance to its nearest candidate (exact: cdist's matmul shortcut errs by ~1e-3)."""
+    return th.cdist(points, candidates, compute_mode="donot_use_mm_for_euclid_dist").min(dim=1).values
+
+
+@pytest.mark.parametrize("starts", ["data", "model"])
+def test_diversity_starts(dataset, starts):
+    class RecordStarts(DiversityRegularizer):
+        def __init__(self):
+            self.starts: list[th.Tensor] = []
+
+        def loss(self, dynamics, policy, start, termination_fn=None):
+            self.starts.append(start.observations[:, 0].clone())
+            return dynamics.forward_normalized(start.observations[:, 0], start.actions[:, 0])[1].mean() * 0.0, {}
+
+    regularizer = RecordStarts()
+    settings = {**TINY, "rollout_horizon": 4 * TINY["rollout_length"], "diversity_starts": starts}
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, diversity_regularizer=regularizer, **settings)
+    model.learn(TINY["rollout_freq"])
+    starts_seen = th.cat(regularizer.starts)
+    nearest = distance_to_nearest(starts_seen, model.real_buffer.observations)
+    in_data = (nearest < 1e-6).float().mean().item()
+    if starts == "data":
+        assert in_data == 1.0
+    else:
+        # 3 of the 4 chained segments of each model rollout start on model-generated states
+        assert in_data < 0.5
+        segment_starts = model.model_buffer.storage["observations"][: len(model.model_buffer), 0]
+        assert distance_to_nearest(starts_seen, segment_starts).max().item() < 1e-6
+    assert model.diversity_starts == starts
+
+
+def test_diversity_starts_rejects_unknown_value(dataset):
+    with pytest.raises(ValueError, match="diversity_starts must be one of \\('data', 'model'\\), got 'buffer'"):
+        MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, diversity_starts="buffer", **TINY)
+
+
 def test_uncertainty_penalty_lowers_rollout_rewards(dataset):
     model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **TINY)
     model.pretrain_dynamics()

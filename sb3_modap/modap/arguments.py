@@ -19,6 +19,7 @@ _REAL_ARGUMENTS = dict(
 )  # fmt: skip
 
 
+DIVERSITY_STARTS = ("data", "model")
 _NOT_DYNAMICS_KWARGS = {"n_models", "n_init_models", "obs_dim", "action_dim", "device"}
 
 
@@ -31,6 +32,9 @@ def check_arguments(arguments: dict[str, Any]) -> dict[str, Any]:
     checked["rollout_horizon"] = None if horizon is None else as_int("rollout_horizon", horizon, checked["rollout_length"])
     if horizon is not None and checked["rollout_horizon"] % checked["rollout_length"]:
         raise ValueError(f"rollout_horizon must be a multiple of rollout_length={checked['rollout_length']}, got {horizon!r}")
+    if arguments["diversity_starts"] not in DIVERSITY_STARTS:
+        raise ValueError(f"diversity_starts must be one of {DIVERSITY_STARTS}, got {arguments['diversity_starts']!r}")
+    checked["diversity_starts"] = arguments["diversity_starts"]
     for key in sorted(set(arguments["dynamics_kwargs"] or {}) & _NOT_DYNAMICS_KWARGS):
         raise ValueError(f"Pass {key!r} to MoDAP itself, not in dynamics_kwargs")
     return checked

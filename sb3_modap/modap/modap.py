@@ -68,7 +68,11 @@ class MoDAP(OfflineAlgorithm):
         The MI loss scores every elite on every elite's rollouts: its cost grows as
         ``n_models**2 * diversity_batch_size * rollout_length`` ensemble passes per model update step
     :param diversity_coef: ``lambda``, the weight of the diversity loss
-    :param diversity_batch_size: dataset start states per diversity-loss evaluation
+    :param diversity_batch_size: start states per diversity-loss evaluation
+    :param diversity_starts: where the diversity loss's rollouts start: ``"data"`` (dataset states, where ``L_MLE``
+        also holds the models) or ``"model"`` (the start states of the model buffer's segments: where the current
+        policy goes in the models, up to ``rollout_horizon`` steps from the data; dataset states until the buffer
+        has segments)
     :param model_update_steps: ensemble gradient steps per iteration (with a regulariser)
     :param dynamics_batch_size: real transitions per MLE minibatch of the model updates
     :param uncertainty_penalty: MAPLE/MOPO reward penalty coefficient (0 for MoDAP, 0.25 for MAPLE's D4RL default)
@@ -124,6 +128,7 @@ class MoDAP(OfflineAlgorithm):
         diversity_regularizer: str | DiversityRegularizer | None = "mi",
         diversity_coef: float = 1.5,
         diversity_batch_size: int = 128,
+        diversity_starts: str = "data",
         model_update_steps: int = 50,
         dynamics_batch_size: int = 256,
         uncertainty_penalty: float = 0.0,
@@ -157,6 +162,7 @@ class MoDAP(OfflineAlgorithm):
         self.hidden_refresh_freq, self.obs_clip_margin = args["hidden_refresh_freq"], args["obs_clip_margin"]
         self.diversity_regularizer = make_diversity_regularizer(diversity_regularizer, obs_clip_margin=self.obs_clip_margin)
         self.diversity_coef, self.diversity_batch_size = args["diversity_coef"], args["diversity_batch_size"]
+        self.diversity_starts = args["diversity_starts"]
         self.model_update_steps, self.dynamics_batch_size = args["model_update_steps"], args["dynamics_batch_size"]
         self.uncertainty_penalty = args["uncertainty_penalty"]
         self.diversity_probe = bool(diversity_probe)
@@ -339,9 +345,16 @@ class MoDAP(OfflineAlgorithm):
         batch = self.real_buffer.sample_transitions(self.dynamics_batch_size)
         return self.dynamics.nll_loss(batch.observations, batch.actions, batch.next_observations, batch.rewards, "elites")
 
+    def _diversity_start_states(self) -> SegmentSamples:
+        """A batch of start states of the diversity loss's rollouts (``diversity_starts``)."""
+        model_buffer = self.model_buffer
+        # zips saved before diversity_starts existed started from the data
+        if getattr(self, "diversity_starts", "data") == "model" and model_buffer is not None and len(model_buffer) > 0:
+            return model_buffer.sample(self.diversity_batch_size)
+        return self.real_buffer.sample(self.diversity_batch_size)
+
     def _update_dynamics(self) -> None:
         """The model update of an iteration: ``L_MLE + diversity_coef * L_div`` on the elites (none without a regulariser)."""
-        real_buffer = self.real_buffer
         # load(path, diversity_regularizer="mi") (rl_zoo3's -i) sets the attribute to a str
         regularizer = self.diversity_regularizer = make_diversity_regularizer(
             self.diversity_regularizer, obs_clip_margin=self.obs_clip_margin
@@ -359,7 +372,7 @@ class MoDAP(OfflineAlgorithm):
         for _ in range(steps):
             with th.set_grad_enabled(not frozen):
                 mle = self._mle_loss()
-                start = real_buffer.sample(self.diversity_batch_size)
+                start = self._diversity_start_states()
                 div_loss, div_stats = scorer.loss(self.dynamics, self.policy, start, self._termination)
             stats: dict[str, Any] = {**div_stats, "mle_loss": mle.detach() / self.dynamics.n_models}
             if not frozen:
