@@ -319,9 +319,18 @@ def test_diversity_starts(dataset, starts):
     assert model.diversity_starts == starts
 
 
-def test_diversity_starts_rejects_unknown_value(dataset):
-    with pytest.raises(ValueError, match="diversity_starts must be one of \\('data', 'model'\\), got 'buffer'"):
+def test_diversity_starts_saved_and_checked_at_load(dataset, tmp_path):
+    message = "diversity_starts must be 'data' \\(dataset states\\) or 'model' \\(the model buffer's\\), got 'buffer'"
+    with pytest.raises(ValueError, match=message):
         MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, diversity_starts="buffer", **TINY)
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, diversity_starts="model", **TINY)
+    model.learn(TINY["rollout_freq"])
+    model.save(tmp_path / "model.zip")
+    assert MoDAP.load(tmp_path / "model.zip", dataset=dataset).diversity_starts == "model"
+    # load's keyword arguments bypass the constructor: the misspelt value fails at the first model update
+    loaded = MoDAP.load(tmp_path / "model.zip", dataset=dataset, diversity_starts="buffer")
+    with pytest.raises(ValueError, match=message):
+        loaded.learn(TINY["rollout_freq"], reset_num_timesteps=False)
 
 
 def test_uncertainty_penalty_lowers_rollout_rewards(dataset):

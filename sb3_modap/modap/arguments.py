@@ -23,8 +23,16 @@ DIVERSITY_STARTS = ("data", "model")
 _NOT_DYNAMICS_KWARGS = {"n_models", "n_init_models", "obs_dim", "action_dim", "device"}
 
 
+def check_diversity_starts(value: Any) -> str:
+    """``value`` if it is a valid ``diversity_starts``; raises ``ValueError`` naming the choices otherwise."""
+    if value not in DIVERSITY_STARTS:
+        raise ValueError(f"diversity_starts must be 'data' (dataset states) or 'model' (the model buffer's), got {value!r}")
+    return value
+
+
 def check_arguments(arguments: dict[str, Any]) -> dict[str, Any]:
-    """The numeric constructor arguments, checked (integral floats become ints); raises ``ValueError`` naming the bad one."""
+    """The constructor arguments that have a range or a set of values, checked (integral floats become ints); raises
+    ``ValueError`` naming the bad one."""
     checked = check_numbers(arguments, _INT_ARGUMENTS, _REAL_ARGUMENTS)
     if checked["n_models"] > checked["n_init_models"]:
         raise ValueError(f"Need n_models <= n_init_models, got {checked['n_models']} and {checked['n_init_models']}")
@@ -32,9 +40,7 @@ def check_arguments(arguments: dict[str, Any]) -> dict[str, Any]:
     checked["rollout_horizon"] = None if horizon is None else as_int("rollout_horizon", horizon, checked["rollout_length"])
     if horizon is not None and checked["rollout_horizon"] % checked["rollout_length"]:
         raise ValueError(f"rollout_horizon must be a multiple of rollout_length={checked['rollout_length']}, got {horizon!r}")
-    if arguments["diversity_starts"] not in DIVERSITY_STARTS:
-        raise ValueError(f"diversity_starts must be one of {DIVERSITY_STARTS}, got {arguments['diversity_starts']!r}")
-    checked["diversity_starts"] = arguments["diversity_starts"]
+    checked["diversity_starts"] = check_diversity_starts(arguments["diversity_starts"])
     for key in sorted(set(arguments["dynamics_kwargs"] or {}) & _NOT_DYNAMICS_KWARGS):
         raise ValueError(f"Pass {key!r} to MoDAP itself, not in dynamics_kwargs")
     return checked

@@ -22,7 +22,7 @@ from sb3_modap.common.rollout import model_rollout
 from sb3_modap.common.sac import entropy_coefficient_step, make_entropy_coefficient
 from sb3_modap.common.termination import TerminationFn, get_termination_fn
 from sb3_modap.common.type_aliases import SegmentSamples
-from sb3_modap.modap.arguments import check_arguments
+from sb3_modap.modap.arguments import check_arguments, check_diversity_starts
 from sb3_modap.modap.policies import MlpGruPolicy, RecurrentActor, RecurrentCritic
 
 
@@ -70,9 +70,9 @@ class MoDAP(OfflineAlgorithm):
     :param diversity_coef: ``lambda``, the weight of the diversity loss
     :param diversity_batch_size: start states per diversity-loss evaluation
     :param diversity_starts: where the diversity loss's rollouts start: ``"data"`` (dataset states, where ``L_MLE``
-        also holds the models) or ``"model"`` (the start states of the model buffer's segments: where the current
-        policy goes in the models, up to ``rollout_horizon`` steps from the data; dataset states until the buffer
-        has segments)
+        also holds the models) or ``"model"`` (the start states of the model buffer's segments: where the policies of
+        the last ``model_retain_iterations`` iterations went in the models, up to ``rollout_horizon`` steps from the
+        data; dataset states until the buffer has segments)
     :param model_update_steps: ensemble gradient steps per iteration (with a regulariser)
     :param dynamics_batch_size: real transitions per MLE minibatch of the model updates
     :param uncertainty_penalty: MAPLE/MOPO reward penalty coefficient (0 for MoDAP, 0.25 for MAPLE's D4RL default)
@@ -348,8 +348,9 @@ class MoDAP(OfflineAlgorithm):
     def _diversity_start_states(self) -> SegmentSamples:
         """A batch of start states of the diversity loss's rollouts (``diversity_starts``)."""
         model_buffer = self.model_buffer
-        # zips saved before diversity_starts existed started from the data
-        if getattr(self, "diversity_starts", "data") == "model" and model_buffer is not None and len(model_buffer) > 0:
+        # load(path, diversity_starts=...) sets the attribute without the constructor's check
+        starts = check_diversity_starts(self.diversity_starts)
+        if starts == "model" and model_buffer is not None and len(model_buffer) > 0:
             return model_buffer.sample(self.diversity_batch_size)
         return self.real_buffer.sample(self.diversity_batch_size)
 
