@@ -77,6 +77,11 @@ def make_parser() -> argparse.ArgumentParser:
     recipe.add_argument(
         "--n-trajectories", type=int, nargs="*", help="sizes N of the medium-<N>traj subsets (default 10 100; none: empty)"
     )
+    recipe.add_argument(
+        "--stop-at-medium",
+        action="store_true",
+        help="stop SAC at the first checkpoint reaching --medium-fraction (no expert datasets then)",
+    )
     recipe.add_argument("--n-eval-episodes", type=int, help="episodes per evaluation (default 10)")
     recipe.add_argument("--datasets", nargs="+", choices=RECIPE_DATASETS, help="datasets to write (default all)")
     recipe.add_argument(
@@ -229,6 +234,7 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
         ref_max_score=args.ref_max_score,
         overwrite=args.overwrite,
         progress_bar=progress_bar,
+        stop_at_medium=args.stop_at_medium,
     )
 
 

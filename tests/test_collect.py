@@ -312,3 +312,77 @@ def test_embedded_dataset(tmp_path, monkeypatch):
     normalized = (behaviour_return - metadata["ref_min_score"]) / (metadata["ref_max_score"] - metadata["ref_min_score"])
     assert 0.2 < normalized < 0.8
     assert behaviour_return > random_return + 200
+
+
+def test_d4rl_recipe_resumes_after_interruption(tmp_path, monkeypatch, expert_above_random):
+    """A run killed after its second checkpoint goes on from it: the checkpoint grid, the replay buffer and the
+    medium-replay dataset are those of one run of the full length, the cut episode stored as a truncation."""
+    settings = dict(
+        train_steps=450,
+        n_steps=200,
+        checkpoint_freq=150,
+        n_eval_episodes=1,
+        n_trajectories=(),
+        datasets=("medium-replay",),
+        save_dir=tmp_path,
+        medium_fraction=2.0,  # never reached: the medium checkpoint is the best one, the replay buffer's length varies
+        sac_kwargs=dict(policy_kwargs=dict(net_arch=[8]), learning_starts=50, batch_size=32),
+        verbose=0,
+    )
+    on_rollout_end = recipe._CheckpointEvaluation._on_rollout_end
+
+    def killed_at_300(self):
+        on_rollout_end(self)
+        if self.num_timesteps == 300:
+            raise KeyboardInterrupt("killed")
+
+    monkeypatch.setattr(recipe._CheckpointEvaluation, "_on_rollout_end", killed_at_300)
+    with pytest.raises(KeyboardInterrupt):
+        d4rl_recipe("Pendulum-v1", "test/resumed", **settings)
+    state = json.loads((tmp_path / "training.json").read_text())
+    assert state["timesteps"] == 300 and [c["timesteps"] for c in state["checkpoints"]] == [150, 300]
+    assert not minari.list_local_datasets(prefix="test/resumed")
+
+    monkeypatch.setattr(recipe._CheckpointEvaluation, "_on_rollout_end", on_rollout_end)
+    with pytest.warns(UserWarning, match="No checkpoint reached"):
+        datasets = d4rl_recipe("Pendulum-v1", "test/resumed", **settings)
+    summary = json.loads((tmp_path / "recipe.json").read_text())
+    assert [c["timesteps"] for c in summary["checkpoints"]] == [150, 300, 450]
+    # The first two evaluations are the interrupted run's, kept, not redone.
+    assert [c["mean_return"] for c in summary["checkpoints"][:2]] == [c["mean_return"] for c in state["checkpoints"]]
+    medium_steps = summary["medium_checkpoint"]["timesteps"]
+    episodes = check_episodes(datasets["medium-replay"], medium_steps)
+    lengths = [len(e) for e in episodes]
+    if medium_steps > 300:
+        # Pendulum's 200-step episodes, cut by the interruption at step 300 and restarted there.
+        assert lengths[:3] == [200, 100, 150] and bool(episodes[1].truncations[-1])
+        assert not np.allclose(episodes[2].observations[0], episodes[1].observations[-1])
+
+    with pytest.raises(ValueError, match="other settings"):
+        d4rl_recipe("Pendulum-v1", "test/resumed-other", **{**settings, "seed": 1})
+
+
+def test_d4rl_recipe_stops_at_medium(tmp_path, expert_above_random):
+    datasets = d4rl_recipe(
+        "Pendulum-v1",
+        "test/stopped",
+        train_steps=600,
+        n_steps=200,
+        checkpoint_freq=150,
+        n_eval_episodes=1,
+        n_trajectories=(),
+        datasets=("medium", "medium-replay"),
+        save_dir=tmp_path,
+        ref_min_score=-100_000.0,
+        ref_max_score=0.0,
+        stop_at_medium=True,
+        sac_kwargs=dict(policy_kwargs=dict(net_arch=[8]), learning_starts=50, batch_size=32),
+        verbose=0,
+    )
+    summary = json.loads((tmp_path / "recipe.json").read_text())
+    assert [c["timesteps"] for c in summary["checkpoints"]] == [150]
+    assert datasets["medium-replay"].total_steps == 150
+    with pytest.raises(ValueError, match="expert"):
+        d4rl_recipe("Hopper-v5", "test/stopped2", train_steps=10, stop_at_medium=True, save_dir=tmp_path / "x")
+    with pytest.raises(ValueError, match="reference scores"):
+        d4rl_recipe("Pendulum-v1", "test/stopped3", train_steps=10, datasets=("medium",), stop_at_medium=True)

@@ -17,24 +17,45 @@ from gymnasium import spaces
 from minari.data_collector import EpisodeBuffer
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.save_util import save_to_pkl
 from stable_baselines3.common.utils import set_random_seed
 
 from sb3_modap.common.collection.episodes import evaluate_returns, make_env, replay_buffer_episodes, run_episodes
 from sb3_modap.common.collection.writing import check_dataset_id, resolve_ref_scores, write_dataset
 from sb3_modap.common.d4rl import MEDIUM_FRACTION, RECIPE_DATASETS
 from sb3_modap.common.env_ids import env_id_of
+from sb3_modap.common.save_util import atomic_path
 
 __all__ = ["d4rl_recipe"]
 
 # Evaluation episodes use reset seeds far from the collection ones so they never share initial states.
 _EVAL_SEED_OFFSET = 1_000_000
+# Files of a resumable training run, beside its checkpoints.
+_TRAINING_STATE = "training.json"
+_REPLAY_BUFFER = "replay_buffer.pkl"
 
 
 class _CheckpointEvaluation(BaseCallback):
-    """Every ``freq`` steps, save the model and evaluate it on fixed starts."""
+    """
+    Every ``freq`` steps, save the model and its replay buffer (atomically) and evaluate the model on fixed starts.
+
+    What it has seen is kept in ``save_dir/training.json`` so that an interrupted run resumes from its last checkpoint.
+    With ``stop_fraction``, training stops at the first checkpoint whose normalised mean return reaches it.
+    """
 
     def __init__(
-        self, eval_env: gym.Env, freq: int, save_dir: Path, n_eval_episodes: int, deterministic: bool, seed: int, verbose: int
+        self,
+        eval_env: gym.Env,
+        freq: int,
+        save_dir: Path,
+        n_eval_episodes: int,
+        deterministic: bool,
+        seed: int,
+        verbose: int,
+        checkpoints: list[dict[str, Any]] | None = None,
+        stop_fraction: float | None = None,
+        refs: tuple[float, float] | None = None,
+        run_settings: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(verbose)
         self.eval_env = eval_env
@@ -43,17 +64,45 @@ class _CheckpointEvaluation(BaseCallback):
         self.n_eval_episodes = n_eval_episodes
         self.deterministic = deterministic
         self.seed = seed
-        self.checkpoints: list[dict[str, Any]] = []
+        self.checkpoints: list[dict[str, Any]] = list(checkpoints or [])
+        self.stop_fraction = stop_fraction
+        self.refs = refs
+        self.run_settings = dict(run_settings or {})
+        done = self.checkpoints[-1]["timesteps"] if self.checkpoints else 0
+        self.next_checkpoint = (done // freq + 1) * freq
+        self.stop = False
 
     def _on_step(self) -> bool:
-        if self.n_calls % self.freq == 0:
-            path = self.save_dir / f"sac_{self.num_timesteps}_steps.zip"
-            self.model.save(path)
-            returns = evaluate_returns(self.eval_env, self.model, self.n_eval_episodes, self.deterministic, self.seed)
-            self.checkpoints.append({"timesteps": self.num_timesteps, "path": str(path), "mean_return": float(returns.mean())})
+        return not self.stop
+
+    def _on_rollout_end(self) -> None:
+        # After the rollout's transitions are stored (on_step comes before), so the replay buffer holds exactly
+        # num_timesteps of them; num_timesteps, not n_calls, so a resumed run keeps the first one's checkpoint grid.
+        if self.num_timesteps < self.next_checkpoint:
+            return
+        self.next_checkpoint = (self.num_timesteps // self.freq + 1) * self.freq
+        checkpoint_dir = self.save_dir / "checkpoints"
+        path = checkpoint_dir / f"sac_{self.num_timesteps}_steps.zip"
+        with atomic_path(path, "the SAC checkpoint") as tmp:
+            self.model.save(tmp)
+        with atomic_path(checkpoint_dir / _REPLAY_BUFFER, "the SAC replay buffer") as tmp:
+            assert isinstance(self.model, SAC)
+            save_to_pkl(tmp, self.model.replay_buffer)
+        returns = evaluate_returns(self.eval_env, self.model, self.n_eval_episodes, self.deterministic, self.seed)
+        checkpoint = {"timesteps": self.num_timesteps, "path": str(path), "mean_return": float(returns.mean())}
+        if self.refs is not None:
+            checkpoint["normalized"] = (checkpoint["mean_return"] - self.refs[0]) / (self.refs[1] - self.refs[0])
+        self.checkpoints.append(checkpoint)
+        state = {**self.run_settings, "timesteps": self.num_timesteps, "checkpoints": self.checkpoints}
+        with atomic_path(self.save_dir / _TRAINING_STATE, "the recipe's training state") as tmp:
+            tmp.write_text(json.dumps(state, indent=2))
+        if self.verbose > 0:
+            norm = f" (normalised {checkpoint['normalized']:.3f})" if "normalized" in checkpoint else ""
+            print(f"checkpoint {self.num_timesteps} steps: mean return {returns.mean():.1f} +/- {returns.std():.1f}{norm}")
+        if self.stop_fraction is not None and checkpoint.get("normalized", -np.inf) >= self.stop_fraction:
             if self.verbose > 0:
-                print(f"checkpoint {self.num_timesteps} steps: mean return {returns.mean():.1f} +/- {returns.std():.1f}")
-        return True
+                print(f"normalised return {checkpoint['normalized']:.3f} >= {self.stop_fraction:.3f}: training stops")
+            self.stop = True
 
 
 def _choose_medium(
@@ -122,6 +171,32 @@ class _RecipeWriter:
         )
 
 
+def _resumable_state(save_dir: Path, run_settings: dict[str, Any]) -> dict[str, Any] | None:
+    """The training state of an interrupted run with the same settings in ``save_dir``, or ``None`` for a fresh start."""
+    state_path = save_dir / _TRAINING_STATE
+    if not state_path.exists():
+        return None
+    try:
+        state = json.loads(state_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{state_path} is not valid JSON ({exc}); delete it (and {save_dir}/checkpoints) to start over") from exc
+    changed = {key: (state.get(key), value) for key, value in run_settings.items() if state.get(key) != value}
+    if changed:
+        details = ", ".join(f"{key}: {old!r} there, {new!r} now" for key, (old, new) in changed.items())
+        raise ValueError(
+            f"{save_dir} holds an interrupted recipe run with other settings ({details}). Use another --output-dir,"
+            " or the same settings to resume it."
+        )
+    if not state.get("checkpoints"):
+        return None
+    last = Path(state["checkpoints"][-1]["path"])
+    buffer = save_dir / "checkpoints" / _REPLAY_BUFFER
+    for needed in (last, buffer):
+        if not needed.exists():
+            raise FileNotFoundError(f"{state_path} names {needed}, which is missing: the run cannot resume from it")
+    return state
+
+
 def _train_behaviour(
     env_id: str,
     train_steps: int,
@@ -133,23 +208,70 @@ def _train_behaviour(
     sac_kwargs: dict[str, Any] | None,
     progress_bar: bool,
     verbose: int,
+    stop_fraction: float | None = None,
+    refs: tuple[float, float] | None = None,
 ) -> tuple[SAC, list[dict[str, Any]]]:
     sac_kwargs = dict(sac_kwargs or {})
     sac_kwargs["buffer_size"] = max(int(sac_kwargs.get("buffer_size", 0)), train_steps)
     sac_kwargs.setdefault("verbose", 0)
-    model = SAC("MlpPolicy", make_env(env_id), seed=seed, device="cpu", **sac_kwargs)
+    run_settings = {
+        "env_id": env_id,
+        "seed": seed,
+        "checkpoint_freq": checkpoint_freq,
+        "n_eval_episodes": n_eval_episodes,
+        "deterministic": deterministic,
+        "sac_kwargs": {key: value for key, value in sac_kwargs.items() if key not in ("buffer_size", "verbose")},
+    }
+    state = _resumable_state(save_dir, run_settings)
+    if state is None:
+        model = SAC("MlpPolicy", make_env(env_id), seed=seed, device="cpu", **sac_kwargs)
+        done = 0
+    else:
+        done = int(state["timesteps"])
+        model = _resume_sac(Path(state["checkpoints"][-1]["path"]), save_dir, env_id, seed, done, sac_kwargs["buffer_size"])
+        if verbose > 0:
+            print(f"resuming the SAC run in {save_dir} from its checkpoint at {done} steps")
     callback = _CheckpointEvaluation(
         make_env(env_id),
         checkpoint_freq,
-        save_dir / "checkpoints",
+        save_dir,
         n_eval_episodes,
         deterministic,
         seed + _EVAL_SEED_OFFSET,
         verbose,
+        checkpoints=None if state is None else state["checkpoints"],
+        stop_fraction=stop_fraction,
+        refs=refs,
+        run_settings=run_settings,
     )
-    model.learn(train_steps, callback=callback, progress_bar=progress_bar)
-    model.save(save_dir / "expert.zip")
+    last = callback.checkpoints[-1] if callback.checkpoints else None
+    stopped = stop_fraction is not None and last is not None and last.get("normalized", -np.inf) >= stop_fraction
+    if done < train_steps and not stopped:
+        model.learn(train_steps - done, callback=callback, progress_bar=progress_bar, reset_num_timesteps=state is None)
+    with atomic_path(save_dir / "expert.zip", "the final SAC policy") as tmp:
+        model.save(tmp)
     return model, callback.checkpoints
+
+
+def _resume_sac(path: Path, save_dir: Path, env_id: str, seed: int, done: int, buffer_size: int) -> SAC:
+    """Load the SAC checkpoint at ``path`` with its replay buffer; the episode the interruption cut is marked truncated."""
+    model = SAC.load(path, env=make_env(env_id), device="cpu", buffer_size=buffer_size)
+    model.load_replay_buffer(save_dir / "checkpoints" / _REPLAY_BUFFER)
+    buffer = model.replay_buffer
+    assert buffer is not None
+    if buffer.pos != done % buffer.buffer_size:
+        raise ValueError(
+            f"The replay buffer in {save_dir / 'checkpoints'} holds {buffer.pos} transitions, the checkpoint {done}:"
+            " they are not of one moment; delete the folder to start over"
+        )
+    last = (buffer.pos - 1) % buffer.buffer_size
+    if not buffer.dones[last, 0]:
+        # The env restarts here: the interrupted episode ends as a time-limit cut (bootstrapped, not a termination).
+        buffer.dones[last, 0] = 1.0
+        buffer.timeouts[last, 0] = 1.0
+    model._last_obs = None  # type: ignore[assignment]  # learn() then resets the fresh env
+    model.set_random_seed(seed + done)
+    return model
 
 
 def d4rl_recipe(
@@ -172,6 +294,7 @@ def d4rl_recipe(
     overwrite: bool = False,
     progress_bar: bool = False,
     verbose: int = 1,
+    stop_at_medium: bool = False,
 ) -> dict[str, minari.MinariDataset]:
     """
     Make D4RL-style datasets of an environment with an SB3 SAC behaviour policy trained here.
@@ -194,6 +317,10 @@ def d4rl_recipe(
     A summary (returns of every checkpoint, the chosen one, reference scores, ids) is written to
     ``save_dir/recipe.json``.
 
+    The run is resumable: every checkpoint saves the SAC model, its replay buffer and ``save_dir/training.json``
+    atomically, and a rerun with the same settings and ``save_dir`` goes on from the last checkpoint (the episode
+    the interruption cut is stored as a time-limit truncation).
+
     :param env_id: Gymnasium env id with Box observation and action spaces
     :param prefix: namespace of the datasets, e.g. ``local/hopper``
     :param train_steps: SAC training budget in env steps
@@ -215,6 +342,8 @@ def d4rl_recipe(
     :param overwrite: replace existing datasets with the same ids
     :param progress_bar: show progress bars
     :param verbose: 0 for no output, 1 to print checkpoints and choices
+    :param stop_at_medium: stop training at the first checkpoint that reaches ``medium_fraction`` (needs known
+        reference scores; ``expert`` and ``medium-expert`` are then not available)
     :return: the datasets written, by name (``"medium"``, ``"medium-100traj"``...)
     """
     unknown = set(datasets) - set(RECIPE_DATASETS)
@@ -236,6 +365,14 @@ def d4rl_recipe(
             f" {env.action_space}"
         )
     refs, refs_source = resolve_ref_scores(env_id, ref_min_score, ref_max_score)
+    if stop_at_medium:
+        if refs is None:
+            raise ValueError(
+                f"stop_at_medium needs reference scores to tell when a checkpoint is medium; {env_id} has none known:"
+                " give ref_min_score and ref_max_score (--ref-min-score/--ref-max-score)"
+            )
+        if {"expert", "medium-expert"} & set(datasets):
+            raise ValueError("stop_at_medium ends training at the medium policy: drop 'expert' and 'medium-expert'")
     save_dir = Path(save_dir) if save_dir is not None else Path("logs", "collect", env_id)
     (save_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
     log = print if verbose > 0 else (lambda *args, **kwargs: None)
@@ -244,7 +381,18 @@ def d4rl_recipe(
     random_returns = evaluate_returns(env, None, n_eval_episodes, seed=eval_seed)
     log(f"random actions: mean return {random_returns.mean():.1f} +/- {random_returns.std():.1f}")
     model, checkpoints = _train_behaviour(
-        env_id, train_steps, checkpoint_freq, save_dir, n_eval_episodes, deterministic, seed, sac_kwargs, progress_bar, verbose
+        env_id,
+        train_steps,
+        checkpoint_freq,
+        save_dir,
+        n_eval_episodes,
+        deterministic,
+        seed,
+        sac_kwargs,
+        progress_bar,
+        verbose,
+        stop_fraction=medium_fraction if stop_at_medium else None,
+        refs=refs,
     )
     expert_returns = evaluate_returns(env, model, n_eval_episodes, deterministic, eval_seed)
     log(f"final (expert) policy: mean return {expert_returns.mean():.1f} +/- {expert_returns.std():.1f}")
@@ -312,7 +460,8 @@ def d4rl_recipe(
         "checkpoints": checkpoints,
         "datasets": {name: ids[name] for name in written},
     }
-    (save_dir / "recipe.json").write_text(json.dumps(summary, indent=2))
+    with atomic_path(save_dir / "recipe.json", "the recipe summary") as tmp:
+        tmp.write_text(json.dumps(summary, indent=2))
     for name, dataset in written.items():
         log(f"wrote {ids[name]}: {dataset.total_episodes} episodes, {dataset.total_steps} steps")
     log(f"checkpoints and summary in {save_dir}")
