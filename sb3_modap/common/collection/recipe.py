@@ -179,7 +179,9 @@ def _resumable_state(save_dir: Path, run_settings: dict[str, Any]) -> dict[str, 
     try:
         state = json.loads(state_path.read_text())
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{state_path} is not valid JSON ({exc}); delete it (and {save_dir}/checkpoints) to start over") from exc
+        raise ValueError(
+            f"{state_path} is not valid JSON ({exc}); delete it (and {save_dir}/checkpoints) to start over"
+        ) from exc
     changed = {key: (state.get(key), value) for key, value in run_settings.items() if state.get(key) != value}
     if changed:
         details = ", ".join(f"{key}: {old!r} there, {new!r} now" for key, (old, new) in changed.items())
