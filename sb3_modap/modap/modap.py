@@ -272,8 +272,9 @@ class MoDAP(OfflineAlgorithm):
             batch = self._sample_batch(batch_size)
             # GRU inputs at each step: [s_t, a_{t-1}], t = 0..k
             previous = th.cat([batch.previous_actions.unsqueeze(1), batch.actions], dim=1)
-            actor_latent = self.actor.encoder(batch.observations, previous, batch.actor_hidden)  # (B, k + 1, H)
-            critic_latent = self.critic.encoder(batch.observations, previous, batch.critic_hidden)
+            gru_inputs = self.actor.encoder.inputs(batch.observations, previous)  # the three encoders read one history
+            actor_latent = self.actor.encoder.unroll(gru_inputs, batch.actor_hidden)  # (B, k + 1, H)
+            critic_latent = self.critic.encoder.unroll(gru_inputs, batch.critic_hidden)
             obs, next_obs, mask = batch.observations[:, :-1], batch.observations[:, 1:], batch.masks
 
             # one actor pass over s_0 .. s_k: the first k for the losses, the last k (detached) for the targets
@@ -285,7 +286,7 @@ class MoDAP(OfflineAlgorithm):
 
             with th.no_grad():
                 next_actions, next_log_prob = all_actions[:, 1:].detach(), all_log_prob[:, 1:].detach()
-                target_latent = self.critic_target.encoder(batch.observations, previous, batch.critic_hidden)[:, 1:]
+                target_latent = self.critic_target.encoder.unroll(gru_inputs, batch.critic_hidden)[:, 1:]
                 next_q = self.critic_target(next_obs, target_latent, next_actions).min(dim=0).values
                 next_q = next_q - ent_coef * next_log_prob
                 target_q = batch.rewards + (1.0 - batch.terminations) * self.gamma * next_q

@@ -35,7 +35,16 @@ class GruEncoder(nn.Module):
         :param hidden: ``(batch, hidden_size)``, the state before the first observation
         :return: ``(batch, length, hidden_size)``, the state after each observation
         """
-        out, _ = self.gru(th.cat([observations, previous_actions], dim=-1), hidden.unsqueeze(0).contiguous())
+        return self.unroll(self.inputs(observations, previous_actions), hidden)
+
+    @staticmethod
+    def inputs(observations: th.Tensor, previous_actions: th.Tensor) -> th.Tensor:
+        """The GRU's input ``[s_t, a_{t-1}]``: computed once when several encoders read the same history."""
+        return th.cat([observations, previous_actions], dim=-1)
+
+    def unroll(self, inputs: th.Tensor, hidden: th.Tensor) -> th.Tensor:
+        """:meth:`forward` on inputs made by :meth:`inputs`: ``(batch, length, obs_dim + action_dim)``."""
+        out, _ = self.gru(inputs, hidden.unsqueeze(0).contiguous())
         return out
 
     def step(self, observation: th.Tensor, previous_action: th.Tensor, hidden: th.Tensor) -> th.Tensor:
@@ -102,9 +111,10 @@ class RecurrentCritic(nn.Module):
     def forward(self, observations: th.Tensor, latent: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """Q-values of every critic: ``(n_critics, *batch_shape)``."""
         batch_shape = observations.shape[:-1]
-        features = th.cat([observations, latent], dim=-1).reshape(-1, observations.shape[-1] + latent.shape[-1])
-        q_values = self.critic(features, actions.reshape(-1, actions.shape[-1]))
-        return th.stack([q.reshape(batch_shape) for q in q_values])
+        # one concatenation: SB3's ContinuousCritic.forward would add a second one of the features with the actions
+        q_input = th.cat([observations, latent, actions], dim=-1)
+        q_input = q_input.reshape(-1, q_input.shape[-1])
+        return th.stack([q_net(q_input).reshape(batch_shape) for q_net in self.critic.q_networks])
 
 
 class MlpGruPolicy(BasePolicy):
@@ -200,14 +210,23 @@ class MlpGruPolicy(BasePolicy):
         )
         return RecurrentCritic(self._encoder(), critic).to(self.device)
 
+    def _optimizer_kwargs(self) -> dict[str, Any]:
+        kwargs = dict(self.optimizer_kwargs)
+        # Adam's fused step: one kernel for all parameters instead of a dozen small ops (and a host read) per tensor;
+        # the same state_dict, so zips saved either way load either way
+        if self.optimizer_class in (th.optim.Adam, th.optim.AdamW) and not {"fused", "foreach"} & kwargs.keys():
+            kwargs["fused"] = True
+        return kwargs
+
     def _build(self, lr_schedule: Schedule) -> None:
+        kwargs = self._optimizer_kwargs()
         self.actor = self.make_actor()
-        self.actor.optimizer = self.optimizer_class(self.actor.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
+        self.actor.optimizer = self.optimizer_class(self.actor.parameters(), lr=lr_schedule(1), **kwargs)  # type: ignore[call-arg]
         self.critic = self.make_critic()
         self.critic_target = self.make_critic()
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
-        self.critic.optimizer = self.optimizer_class(self.critic.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
+        self.critic.optimizer = self.optimizer_class(self.critic.parameters(), lr=lr_schedule(1), **kwargs)  # type: ignore[call-arg]
         self.critic_target.train(False)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:

@@ -1,0 +1,64 @@
+"""The SAC update's implementation choices keep its numbers, and zips saved by earlier versions act as they did."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_modap import MoDAP
+
+DATA = Path(__file__).resolve().parent / "data"
+TINY = dict(
+    n_models=2, n_init_models=3, rollout_length=3, rollout_batch_size=64, rollout_freq=25, batch_size=16,
+    diversity_batch_size=16, model_update_steps=2, dynamics_kwargs=dict(net_arch=[16], max_epochs=1),
+)  # fmt: skip
+
+
+@pytest.mark.parametrize("version", ["0.1.0", "0.2.0"])
+def test_saved_zip_acts_as_when_saved(version):
+    """Zips of 0.1.0 and of 0.2.0 (made by tests/data/README.md's command) give the actions recorded at saving."""
+    recorded = np.load(DATA / f"modap-{version}-pendulum.npz")
+    model = MoDAP.load(DATA / f"modap-{version}-pendulum.zip", device="cpu")
+    state = None
+    for t, expected in enumerate(recorded["actions"]):
+        episode_start = np.array([t == 0, False, t == 3])
+        obs = recorded["observations"][t]
+        actions, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=True)
+        np.testing.assert_allclose(actions, expected, rtol=0, atol=1e-6)
+
+
+def _trained(optimizer_kwargs: dict, learning_rate: float = 3e-4) -> MoDAP:
+    model = MoDAP(
+        "MlpGruPolicy", "Pendulum-v1", seed=3, device="cpu", diversity_regularizer=None, learning_rate=learning_rate, **TINY,
+        policy_kwargs=dict(net_arch=[16], gru_hidden_size=8, optimizer_kwargs=optimizer_kwargs),
+    )  # fmt: skip
+    model.learn(40)
+    return model
+
+
+def test_fused_adam_update_matches_the_per_tensor_one():
+    """Adam's fused step (the default) trains the same networks as the per-tensor loop, within float tolerance."""
+    fused, loop = _trained({}), _trained(dict(foreach=False))
+    assert fused.actor.optimizer.defaults["fused"] and not loop.actor.optimizer.defaults.get("fused")
+    for a, b in zip(fused.policy.parameters(), loop.policy.parameters(), strict=True):
+        th.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    # and the comparison can fail: training moved the networks
+    untrained = _trained({}, learning_rate=0.0)
+    assert any(not th.equal(a, b) for a, b in zip(fused.policy.parameters(), untrained.policy.parameters()))
+
+
+def test_critic_and_encoder_shortcuts_equal_the_sb3_modules():
+    """One concatenation in the critic and one GRU input for three encoders compute what SB3's modules compute."""
+    policy_kwargs = dict(net_arch=[16], gru_hidden_size=8)
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", seed=0, device="cpu", **TINY, policy_kwargs=policy_kwargs)
+    generator = th.Generator().manual_seed(0)
+    obs, latent = th.randn(4, 5, 3, generator=generator), th.randn(4, 5, 8, generator=generator)
+    actions, hidden = th.rand(4, 5, 1, generator=generator) * 2 - 1, th.randn(4, 8, generator=generator)
+    critic = model.critic
+    features = th.cat([obs, latent], dim=-1).reshape(-1, 11)
+    sb3_q = th.stack([q.reshape(4, 5) for q in critic.critic(features, actions.reshape(-1, 1))])
+    th.testing.assert_close(critic(obs, latent, actions), sb3_q, rtol=0, atol=0)
+    encoder = model.actor.encoder
+    unrolled = encoder.unroll(encoder.inputs(obs, actions), hidden)
+    th.testing.assert_close(unrolled, encoder(obs, actions, hidden), rtol=0, atol=0)
