@@ -14,9 +14,11 @@ Hopper-sized data: obs 11, action 3), on synthetic data, one process:
   matrix product of that part's main shape, timed in the same run: how far the part is from the hardware's own
   limit, so the fastest any implementation of the same computation could run.
 
-    python benchmarks/throughput.py [--device cpu|cuda] [--quick]
+    python benchmarks/throughput.py [--sizes paper|cpu|quick] [--device cpu|cuda]
 
-writes ``benchmarks/results/throughput[_quick][_cuda].{md,json}`` with the load average.
+``--sizes cpu`` is the benchmark suite's ``cpu`` protocol (128x128, GRU 64, minibatch 128, 1,000 rollout starts,
+20 model update steps of 256 diversity starts); ``quick`` only checks the script. Writes
+``benchmarks/results/throughput[_cpu|_quick][_cuda].{md,json}`` with the load average.
 """
 
 from __future__ import annotations
@@ -42,6 +44,15 @@ from sb3_modap import MoDAP
 from sb3_modap.common.rollout import model_rollout
 
 OBS_DIM, ACT_DIM = 11, 3
+# the paper's D4RL sizes, the suite's cpu protocol, and a check of the script
+SIZES: dict[str, dict[str, Any]] = {
+    "paper": dict(net_arch=[256, 256], gru_hidden_size=128, batch_size=256, rollout_batch_size=50_000,
+                  model_update_steps=50, diversity_batch_size=128),
+    "cpu": dict(net_arch=[128, 128], gru_hidden_size=64, batch_size=128, rollout_batch_size=1000,
+                model_update_steps=20, diversity_batch_size=256),
+    "quick": dict(net_arch=[64, 64], gru_hidden_size=32, batch_size=64, rollout_batch_size=2000,
+                  model_update_steps=50, diversity_batch_size=128),
+}  # fmt: skip
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 
@@ -180,15 +191,17 @@ def matmul_peak(members: int, rows: int, inner: int, cols: int, device: th.devic
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--quick", action="store_true", help="small sizes and few repeats, to check the script")
+    parser.add_argument("--sizes", choices=sorted(SIZES), default="paper", help="paper (default), cpu or quick")
+    parser.add_argument("--quick", action="store_true", help="--sizes quick (kept for older commands)")
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
+    sizes = SIZES["quick" if args.quick else args.sizes]
     th.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     device = th.device(args.device)
     os.environ.setdefault("MINARI_DATASETS_PATH", str(RESULTS_DIR / ".minari_bench"))
-    quick = args.quick
-    net_arch, hidden, batch, k = ([64, 64], 32, 64, 5) if quick else ([256, 256], 128, 256, 5)
-    rollout_starts = 2000 if quick else 50_000
+    quick = sizes is SIZES["quick"]
+    net_arch, hidden, batch, k = sizes["net_arch"], sizes["gru_hidden_size"], sizes["batch_size"], 5
+    rollout_starts = sizes["rollout_batch_size"]
     sac_calls = 5 if quick else 30
     dataset_id = f"bench/hopper/synthetic{int(quick)}-v0"
     dataset = (
@@ -198,7 +211,8 @@ def main() -> None:
     )
     settings = dict(
         batch_size=batch, rollout_length=k, rollout_batch_size=rollout_starts,
-        policy_kwargs=dict(net_arch=net_arch, gru_hidden_size=hidden),
+        policy_kwargs=dict(net_arch=net_arch, gru_hidden_size=hidden), model_update_steps=sizes["model_update_steps"],
+        diversity_batch_size=sizes["diversity_batch_size"],
         dynamics_kwargs=dict(net_arch=[64, 64] if quick else [200, 200, 200, 200]), seed=0, device=device,
     )  # fmt: skip
     models = {}
@@ -325,7 +339,8 @@ def main() -> None:
     ]  # fmt: skip
     table = "\n".join(lines) + "\n"
     print(table)
-    suffix = ("_quick" if quick else "") + ("_cuda" if device.type == "cuda" else "")
+    suffix = "" if args.sizes == "paper" and not quick else f"_{'quick' if quick else args.sizes}"
+    suffix += "_cuda" if device.type == "cuda" else ""
     RESULTS_DIR.mkdir(exist_ok=True)
     (RESULTS_DIR / f"throughput{suffix}.md").write_text(table)
     (RESULTS_DIR / f"throughput{suffix}.json").write_text(json.dumps(results, indent=2))

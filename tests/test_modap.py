@@ -474,7 +474,8 @@ def test_learns_from_medium_data():
 @pytest.mark.slow
 def test_diversity_regularizer_diversifies_deterministic_models(tmp_path):
     """On deterministic data (the embedded Pendulum), MI training makes the elites disagree where the policy's
-    rollouts go, at little cost in data fit; the literal scoring (each elite's own std) is saturated there."""
+    rollouts go; with the fidelity trust region (the default) no elite loses more than 25% on any dimension of the
+    data, without it (0.2.0's "mi") the disagreement comes with damage. The literal scoring is saturated there."""
     settings = dict(
         n_models=3, n_init_models=4, rollout_batch_size=1000, rollout_freq=150, batch_size=128, diversity_coef=1.5,
         model_update_steps=50, diversity_batch_size=200, policy_kwargs=dict(net_arch=[64, 64], gru_hidden_size=16), seed=0,
@@ -486,25 +487,34 @@ def test_diversity_regularizer_diversifies_deterministic_models(tmp_path):
     pretrained.pretrain_dynamics()
     pretrained.dynamics.save(str(tmp_path / "ensemble.pt"))
     models = {}
-    for name, regularizer in (("none", None), ("literal", "mi_literal"), ("mi", "mi")):
+    variants = {
+        "none": dict(diversity_regularizer=None),
+        "literal": dict(diversity_regularizer="mi_literal"),
+        "mi": dict(diversity_regularizer="mi"),
+        "unanchored": dict(diversity_regularizer="mi", fidelity_coef=0.0),
+    }
+    for name, kwargs in variants.items():
         models[name] = MoDAP(
-            "MlpGruPolicy", "Pendulum-v1", dataset=dataset, diversity_regularizer=regularizer,
-            dynamics=str(tmp_path / "ensemble.pt"), **settings,
-        )  # fmt: skip
+            "MlpGruPolicy", "Pendulum-v1", dataset=dataset, dynamics=str(tmp_path / "ensemble.pt"), **kwargs, **settings
+        )
         models[name].learn(601)
     # the same points for every model: steps of the frozen models' rollouts (off the data's support) and the data
     segments = models["none"].model_buffer.sample(2000, generator=th.Generator().manual_seed(0))
     obs, actions = segments.observations[:, 1:].reshape(-1, 3), segments.actions.reshape(-1, 1) * 2.0
     data = models["none"].real_buffer.data
     index = np.random.default_rng(0).choice(data.n_transitions, 3000, replace=False)
-    off_support, in_support_mse = {}, {}
+    off_support, worst_ratio, elite_mse = {}, {}, {}
     for name, model in models.items():
         off_support[name] = model.dynamics.disagreement(obs, actions).mean().item()
         mean, _ = model.dynamics.predict(data.observations[index], data.actions[index])
-        in_support_mse[name] = float(((mean[:, :, :-1] - data.next_observations[index]) ** 2).mean())
-    assert off_support["mi"] >= 2.0 * off_support["none"], off_support
-    assert in_support_mse["mi"] <= 1.1 * in_support_mse["none"], in_support_mse
-    assert off_support["literal"] < 2.0 * off_support["none"], off_support  # today's regulariser falls short
+        elite_mse[name] = ((mean[:, :, :-1] - data.next_observations[index]) ** 2).mean(1)  # (elite, dimension)
+    for name in models:
+        worst_ratio[name] = float((elite_mse[name] / elite_mse["none"]).max())
+    assert worst_ratio["mi"] <= 1.25, worst_ratio
+    assert off_support["mi"] >= 1.15 * off_support["none"], off_support
+    # the trust region is what holds fidelity: without it the elites disagree more, and lose it
+    assert off_support["unanchored"] >= 2.0 * off_support["none"] and worst_ratio["unanchored"] > 1.25, worst_ratio
+    assert off_support["literal"] < 2.0 * off_support["none"], off_support  # the literal scoring falls short
     assert models["mi"].dynamics_stats["grad_norm_ratio"] > 0.05  # L_div moves the models
 
 

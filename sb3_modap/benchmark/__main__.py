@@ -66,6 +66,10 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-ray", action="store_true", help="run the jobs one after the other in this process")
     parser.add_argument("--num-cpus", type=int, help="CPUs of the local Ray (default: all cores, one job each)")
     parser.add_argument("--cpus-per-job", type=float, default=1.0)
+    parser.add_argument(
+        "--max-retries", type=int, default=1,
+        help="times Ray reruns a job whose worker or node died (it resumes from its last checkpoint); default 1",
+    )  # fmt: skip
     parser.add_argument("--gpus-per-job", type=float, default=0.0, help="GPUs each job reserves (0.25: four jobs per GPU)")
     parser.add_argument(
         "--device", help="torch device of the jobs (default: cuda with --gpus-per-job > 0 or --no-ray, else cpu)"
@@ -114,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     results = run_suite(
         jobs, ensembles, use_ray=not args.no_ray, address=args.address, cpus_per_job=args.cpus_per_job,
         gpus_per_job=args.gpus_per_job, num_cpus=args.num_cpus, progress_interval=args.progress_interval,
+        max_retries=args.max_retries,
     )  # fmt: skip
     # the folder's reports cover every finished job in it, this command's and earlier ones' (other methods, sweeps)
     reported = folder_results(args.results, results)

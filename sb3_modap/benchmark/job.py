@@ -24,6 +24,8 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from sb3_modap.benchmark.spec import METHOD_LABELS, EnsembleSpec, JobSpec, canonical
 
 MODEL_FILE, STATE_FILE = "model.zip", "state.json"
+# a job's own progress (step, last score, updates/s), rewritten at each evaluation: what the suite's progress lines read
+JOB_PROGRESS_FILE = "progress.json"
 # the model-rollout buffer of a checkpoint carries the checkpoint's step in its name: a crash between writing it and
 # the model leaves a buffer that no model's step names, so a resumed job never pairs a model with another step's buffer
 BUFFER_PREFIX = "model_buffer-"
@@ -166,11 +168,16 @@ class BenchmarkEvalCallback(EvalCallback):
     SB3's ``EvalCallback`` on the model's step counter, so that a resumed run keeps the same evaluation grid, with
     an evaluation at step 0 of a fresh run and a hook after each evaluation (the job records it and checkpoints).
 
+    Each evaluation's episodes start from resets seeded by ``seed`` and the step: a run resumed after a crash
+    evaluates on the same starts as the run that was not interrupted (an env seeded once would carry its random
+    state across evaluations, and lose it in the crash).
+
     :param eval_env: the evaluation env
     :param eval_freq: evaluate every this many gradient steps
     :param n_eval_episodes: episodes per evaluation
     :param log_path: folder of SB3's ``evaluations.npz``
     :param on_evaluation: ``(step, episode returns, episode lengths) -> None``, after each evaluation
+    :param seed: seed of the evaluation episodes' resets (with the step)
     """
 
     def __init__(
@@ -180,12 +187,21 @@ class BenchmarkEvalCallback(EvalCallback):
         n_eval_episodes: int,
         log_path: str,
         on_evaluation: Callable[[int, list[float], list[int]], None],
+        seed: int = 0,
     ):
         super().__init__(
             eval_env, n_eval_episodes=n_eval_episodes, eval_freq=eval_freq, log_path=log_path, deterministic=True, verbose=0
         )
         self.on_evaluation = on_evaluation
+        self.seed = seed
         self.eval_s = 0.0  # evaluations and checkpoints
+        # SB3 writes evaluations.npz in place: it writes a hidden partial file instead, then renamed over it
+        self.evaluations_path = os.path.join(log_path, "evaluations.npz")
+        self.partial_path = os.path.join(log_path, ".evaluations-partial")
+        self.log_path = self.partial_path
+
+    def _seed_episodes(self) -> None:
+        self.eval_env.seed(self.seed + self.num_timesteps)
 
     def _on_training_start(self) -> None:
         if self.num_timesteps == 0:
@@ -196,7 +212,9 @@ class BenchmarkEvalCallback(EvalCallback):
         if self.eval_freq <= 0 or self.num_timesteps % self.eval_freq != 0:
             return True
         start = time.time()
+        self._seed_episodes()
         continue_training = super()._on_step()
+        self._publish_evaluations()
         self.on_evaluation(
             self.num_timesteps,
             [float(r) for r in self.evaluations_results[-1]],
@@ -205,10 +223,24 @@ class BenchmarkEvalCallback(EvalCallback):
         self.eval_s += time.time() - start
         return continue_training
 
+    def _write_evaluations(self) -> None:
+        """SB3's ``evaluations.npz``, written atomically: a crash mid-write leaves the previous one whole."""
+        np.savez(
+            self.partial_path, timesteps=self.evaluations_timesteps, results=self.evaluations_results,
+            ep_lengths=self.evaluations_length,
+        )  # fmt: skip
+        self._publish_evaluations()
+
+    def _publish_evaluations(self) -> None:
+        partial = self.partial_path + ".npz"  # np.savez's suffix
+        if os.path.exists(partial):
+            os.replace(partial, self.evaluations_path)
+
     def evaluate_now(self) -> None:
         """Evaluate at the model's current step, off the grid (the last step of a run not ending on it)."""
         assert self.model is not None
         start = time.time()
+        self._seed_episodes()
         returns, lengths = evaluate_policy(
             self.model, self.eval_env, self.n_eval_episodes, deterministic=True, return_episode_rewards=True
         )
@@ -217,13 +249,7 @@ class BenchmarkEvalCallback(EvalCallback):
         self.evaluations_timesteps.append(self.model.num_timesteps)
         self.evaluations_results.append(returns)
         self.evaluations_length.append(lengths)
-        if self.log_path is not None:
-            np.savez(
-                self.log_path,
-                timesteps=self.evaluations_timesteps,
-                results=self.evaluations_results,
-                ep_lengths=self.evaluations_length,
-            )
+        self._write_evaluations()
         self.on_evaluation(self.model.num_timesteps, returns, lengths)
         self.eval_s += time.time() - start
 
@@ -330,18 +356,27 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
             {"step": step, "mean_return": mean, "std_return": float(np.std(returns)), "returns": returns,
              "lengths": lengths, "normalized_score": None if score is None else float(score)}
         )  # fmt: skip
+        elapsed = time.time() - learn_start - callback.eval_s
+        rate = (step - first_step) / elapsed if step > first_step and elapsed > 0 else None
+        write_json(
+            os.path.join(spec.checkpoint_dir, JOB_PROGRESS_FILE),
+            {"step": step, "steps": spec.steps, "mean_return": mean, "normalized_score": curve[-1]["normalized_score"],
+             "updates_per_s": rate, "eta_s": None if rate is None else (spec.steps - step) / rate, "updated": time.time(),
+             "pid": os.getpid(), "host": socket.gethostname(), "attempt": state["attempts"]},
+        )  # fmt: skip
         nonlocal last_checkpoint
         if step > 0 and (step - last_checkpoint >= spec.checkpoint_every or step >= spec.steps):
             checkpoint()
             last_checkpoint = step
 
-    callback = BenchmarkEvalCallback(eval_env, spec.eval_freq, spec.eval_episodes, spec.checkpoint_dir, on_evaluation)
+    callback = BenchmarkEvalCallback(
+        eval_env, spec.eval_freq, spec.eval_episodes, spec.checkpoint_dir, on_evaluation, seed=spec.seed
+    )
     # SB3's evaluations.npz keeps the whole run's evaluations
     callback.evaluations_timesteps = [point["step"] for point in curve]
     callback.evaluations_results = [point["returns"] for point in curve]
     # points written before 0.2.0 have no lengths: 0 marks them unknown
     callback.evaluations_length = [point.setdefault("lengths", [0] * len(point["returns"])) for point in curve]
-    callback.eval_env.seed(spec.seed)
     if model.num_timesteps < spec.steps:
         model.learn(
             spec.steps - model.num_timesteps, callback=callback, log_interval=None, reset_num_timesteps=resumed_from is None
@@ -351,6 +386,9 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
     if not curve or curve[-1]["step"] != model.num_timesteps:
         callback.evaluate_now()  # and checkpoints: the last step
     remove_buffers(spec.checkpoint_dir)  # a finished job needs no rollouts (they are large at the paper's sizes)
+    progress_path = os.path.join(spec.checkpoint_dir, JOB_PROGRESS_FILE)
+    if os.path.exists(progress_path):
+        os.remove(progress_path)  # its result says it all now
     result = {
         "job_id": spec.job_id,
         "status": "done",

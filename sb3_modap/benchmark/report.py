@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from sb3_modap.benchmark.spec import METHOD_LABELS, point_label
+from sb3_modap.common.save_util import atomic_path
 
 
 def _score(point: dict[str, Any]) -> float:
@@ -108,10 +109,10 @@ def write_table(results: list[dict[str, Any]], path: str, data_scores: dict[str,
     failed = [r for r in results if r.get("status") != "done"]
     if failed:
         lines += ["", f"{len(failed)} failed job(s) (rerun the same command to retry them):", ""]
-        lines += [f"- `{r['job_id']}`: {str(r.get('error', 'unknown error')).splitlines()[0]}" for r in failed]
+        lines += [f"- `{r.get('job_id', '?')}`: {(str(r.get('error')) or 'unknown error').splitlines()[0]}" for r in failed]
     text = "\n".join(lines) + "\n"
-    with open(path, "w") as file:
-        file.write(text)
+    with atomic_path(path, "the results table") as tmp:
+        tmp.write_text(text)
     return text
 
 
@@ -165,7 +166,8 @@ def plot_curves(results: list[dict[str, Any]], path: str, data_scores: dict[str,
         axis.set_ylabel(ylabel)
         axis.grid(alpha=0.3)
         axis.legend(fontsize="small")
-    figure.savefig(path, dpi=120)
+    with atomic_path(path, "the figure") as tmp:
+        figure.savefig(tmp, dpi=120, format="png")
 
 
 def _axis_value(value: Any) -> Any:
@@ -217,7 +219,8 @@ def plot_sweep(results: list[dict[str, Any]], path: str) -> bool:
         axis.set_ylabel(ylabel)
         axis.grid(alpha=0.3)
         axis.legend(fontsize="small")
-    figure.savefig(path, dpi=120)
+    with atomic_path(path, "the figure") as tmp:
+        figure.savefig(tmp, dpi=120, format="png")
     return True
 
 

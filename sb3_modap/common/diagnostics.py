@@ -33,6 +33,40 @@ def rollout_disagreement(dynamics: DynamicsEnsemble, policy: MlpGruPolicy, segme
 
 
 @th.no_grad()
+def standardized_disagreement(dynamics: DynamicsEnsemble, obs: th.Tensor, actions: th.Tensor, data_var: th.Tensor) -> float:
+    """
+    The elites' variance of the predicted next state, each dimension divided by the data's variance of that dimension
+    of the state, averaged over dimensions and states: a disagreement in which no dimension outweighs the others.
+
+    :param dynamics: the ensemble
+    :param obs: ``(batch, obs_dim)``
+    :param actions: ``(batch, action_dim)`` in the env's units
+    :param data_var: ``(obs_dim,)``, the data's per-dimension variance of the observations
+    :return: the mean standardised variance
+    """
+    mean, _ = dynamics.forward_normalized(obs, actions)
+    next_obs, _ = dynamics.denormalize_target(obs, mean)  # (n_models, batch, obs_dim)
+    return (next_obs.var(0, unbiased=False) / data_var.clamp_min(1e-12)).mean().item()
+
+
+@th.no_grad()
+def fidelity_summary(ratios: th.Tensor) -> dict[str, float]:
+    """
+    The worst elite-dimension of :meth:`DynamicsEnsemble.fidelity_ratios`.
+
+    :param ratios: ``(n_models, obs_dim + 1)``, each elite's in-support MSE over its reference's, reward last
+    :return: ``fidelity_worst_ratio``, ``fidelity_worst_dim`` (the dimension's index; ``obs_dim`` is the reward) and
+        ``fidelity_mean_ratio``
+    """
+    worst = int(ratios.max(0).values.argmax())
+    return {
+        "fidelity_worst_ratio": ratios[:, worst].max().item(),
+        "fidelity_worst_dim": float(worst),
+        "fidelity_mean_ratio": ratios.mean().item(),
+    }
+
+
+@th.no_grad()
 def real_value_check(
     critic: RecurrentCritic, real_buffer: OfflineSegmentBuffer, returns_to_go: th.Tensor, n: int = 1024
 ) -> dict[str, float]:

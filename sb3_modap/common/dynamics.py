@@ -150,6 +150,8 @@ class DynamicsEnsemble(nn.Module):
         self.register_buffer("holdout_mse_by_dim", th.full((n_init_models, obs_dim + 1), np.nan))
         self.register_buffer("fitted", th.tensor(False))
         self.holdout_indices: np.ndarray | None = None
+        # the frozen copy that fidelity is measured against (set_reference): parameters and their holdout errors
+        self._reference: dict[str, Any] | None = None
         self.optimizer = self.make_optimizer()
         self.to(get_device(device))
 
@@ -157,7 +159,91 @@ class DynamicsEnsemble(nn.Module):
         # ensembles saved by 0.1.0 have neither per-dimension holdout errors nor the data's mean reward: unknown (NaN)
         for name in ("holdout_mse_by_dim", "data_reward_mean"):
             state_dict.setdefault(prefix + name, getattr(self, name).clone())
+        # and ensembles saved before the fidelity reference have none
+        state_dict.setdefault(prefix + "_extra_state", None)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def get_extra_state(self) -> dict[str, Any] | None:
+        return self._reference
+
+    def set_extra_state(self, state: dict[str, Any] | None) -> None:
+        if state is None:
+            self._reference = None
+            return
+        device = self.holdout_mse.device
+        self._reference = {
+            "params": {name: value.to(device) for name, value in state["params"].items()},
+            "mse_by_dim": state["mse_by_dim"].to(device),
+        }
+
+    def forward(
+        self, obs: th.Tensor, actions: th.Tensor, members: th.Tensor | str | None = "elites"
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """:meth:`forward_normalized` (what ``torch.func.functional_call`` runs)."""
+        return self.forward_normalized(obs, actions, members)
+
+    # ------------------------------------------------------------------ fidelity to a frozen reference
+    @property
+    def has_reference(self) -> bool:
+        return self._reference is not None
+
+    def set_reference(self) -> None:
+        """
+        Freeze a copy of the current elites as the reference of :meth:`fidelity_loss` and :meth:`fidelity_ratios`.
+
+        MoDAP sets it before its first model update, so that the reference is the pre-trained ensemble. It is saved
+        with the ensemble's state dict.
+        """
+        if not bool(th.isfinite(self.holdout_mse_by_dim[self.elite_indices]).all()):
+            raise ValueError(
+                "The ensemble has no holdout errors to scale its fidelity by: fit it, or call set_holdout_errors(data)."
+            )
+        self._reference = {
+            "params": {name: param.detach().clone() for name, param in self.named_parameters()},
+            "mse_by_dim": self.holdout_mse_by_dim[self.elite_indices].detach().clone(),
+        }
+
+    def _reference_state(self) -> dict[str, Any]:
+        if self._reference is None:
+            raise ValueError("The ensemble has no fidelity reference: call set_reference() first")
+        return self._reference
+
+    def reference_mean(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """The reference elites' mean prediction of the normalised target: ``(n_models, batch, obs_dim + 1)``."""
+        params = self._reference_state()["params"]
+        with th.no_grad():
+            mean, _ = th.func.functional_call(self, params, (obs, actions), strict=False)
+        return mean
+
+    def fidelity_loss(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """
+        How far the elites' mean predictions moved from the reference's on ``(obs, actions)``, priced per dimension.
+
+        Each elite's squared move on each dimension, averaged over the batch, is divided by the reference elite's
+        holdout MSE on that dimension: a move costs the same on a precise dimension as on a noisy one relative to
+        what the data pin down. Summed over elites and dimensions, so ``c * loss <= budget`` bounds every single
+        elite-dimension's mean squared move to ``budget / c`` of its holdout MSE.
+
+        :param obs: ``(batch, obs_dim)``, data states (where the reference is right)
+        :param actions: ``(batch, action_dim)`` in the env's units
+        :return: scalar, with gradients into the elites
+        """
+        reference = self._reference_state()
+        mean, _ = self.forward_normalized(obs, actions)
+        move = (mean - self.reference_mean(obs, actions)).square().mean(1)  # (n_models, obs_dim + 1)
+        return (move / reference["mse_by_dim"].clamp_min(1e-12)).sum()
+
+    @th.no_grad()
+    def fidelity_ratios(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> th.Tensor:
+        """
+        Each elite's MSE on the transitions against the reference elite's, per dimension (next state, then reward).
+
+        :return: ``(n_models, obs_dim + 1)``; 1 where an elite is as accurate as its reference
+        """
+        target = self.normalize_target(obs, next_obs, rewards)
+        mean, _ = self.forward_normalized(obs, actions)
+        reference = self.reference_mean(obs, actions)
+        return (mean - target).square().mean(1) / (reference - target).square().mean(1).clamp_min(1e-20)
 
     @property
     def device(self) -> th.device:

@@ -14,14 +14,20 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update
 
 from sb3_modap.common.buffers import OfflineSegmentBuffer, SegmentBuffer, concat_segments, masked_mean
-from sb3_modap.common.diagnostics import mean_statistics, real_value_check, rollout_disagreement
+from sb3_modap.common.diagnostics import (
+    fidelity_summary,
+    mean_statistics,
+    real_value_check,
+    rollout_disagreement,
+    standardized_disagreement,
+)
 from sb3_modap.common.diversity import DiversityRegularizer, MutualInformationRegularizer, make_diversity_regularizer
 from sb3_modap.common.dynamics import DynamicsEnsemble
 from sb3_modap.common.offline_algorithm import OfflineAlgorithm
 from sb3_modap.common.rollout import model_rollout
 from sb3_modap.common.sac import entropy_coefficient_step, make_entropy_coefficient
 from sb3_modap.common.termination import TerminationFn, get_termination_fn
-from sb3_modap.common.type_aliases import SegmentSamples
+from sb3_modap.common.type_aliases import SegmentSamples, TransitionSamples
 from sb3_modap.modap.arguments import check_arguments, check_diversity_starts
 from sb3_modap.modap.policies import MlpGruPolicy, RecurrentActor, RecurrentCritic
 
@@ -68,6 +74,12 @@ class MoDAP(OfflineAlgorithm):
         The MI loss scores every elite on every elite's rollouts: its cost grows as
         ``n_models**2 * diversity_batch_size * rollout_length`` ensemble passes per model update step
     :param diversity_coef: ``lambda``, the weight of the diversity loss
+    :param fidelity_coef: weight of the trust region that keeps every elite faithful on the data while the
+        regulariser moves it: each elite's squared move from its pre-trained mean prediction on the MLE minibatch,
+        per dimension over that dimension's pre-trained holdout MSE, summed
+        (:meth:`DynamicsEnsemble.fidelity_loss`). The MI loss can gain at most ``diversity_coef * log(n_models)``
+        per elite, so no elite-dimension moves more than that over ``fidelity_coef`` of its holdout MSE
+        (``docs/diversity.md``); 0 turns it off (0.2.0's ``"mi"``)
     :param diversity_batch_size: start states per diversity-loss evaluation
     :param diversity_starts: where the diversity loss's rollouts start: ``"data"`` (dataset states, where ``L_MLE``
         also holds the models) or ``"model"`` (the start states of the model buffer's segments: where the policies of
@@ -127,6 +139,7 @@ class MoDAP(OfflineAlgorithm):
         hidden_refresh_freq: int = 4,
         diversity_regularizer: str | DiversityRegularizer | None = "mi",
         diversity_coef: float = 1.5,
+        fidelity_coef: float = 1.0,
         diversity_batch_size: int = 128,
         diversity_starts: str = "data",
         model_update_steps: int = 50,
@@ -162,6 +175,7 @@ class MoDAP(OfflineAlgorithm):
         self.hidden_refresh_freq, self.obs_clip_margin = args["hidden_refresh_freq"], args["obs_clip_margin"]
         self.diversity_regularizer = make_diversity_regularizer(diversity_regularizer, obs_clip_margin=self.obs_clip_margin)
         self.diversity_coef, self.diversity_batch_size = args["diversity_coef"], args["diversity_batch_size"]
+        self.fidelity_coef = args["fidelity_coef"]
         self.diversity_starts = args["diversity_starts"]
         self.model_update_steps, self.dynamics_batch_size = args["model_update_steps"], args["dynamics_batch_size"]
         self.uncertainty_penalty = args["uncertainty_penalty"]
@@ -341,9 +355,10 @@ class MoDAP(OfflineAlgorithm):
         for name, value in real_value_check(self.critic, self.real_buffer, self._returns_to_go).items():
             self.logger.record(f"train/{name}", value)
 
-    def _mle_loss(self) -> th.Tensor:
+    def _mle_loss(self, batch: TransitionSamples | None = None) -> th.Tensor:
         """The elites' Gaussian NLL on a minibatch of real transitions (summed over elites)."""
-        batch = self.real_buffer.sample_transitions(self.dynamics_batch_size)
+        if batch is None:
+            batch = self.real_buffer.sample_transitions(self.dynamics_batch_size)
         return self.dynamics.nll_loss(batch.observations, batch.actions, batch.next_observations, batch.rewards, "elites")
 
     def _diversity_start_states(self) -> SegmentSamples:
@@ -369,28 +384,57 @@ class MoDAP(OfflineAlgorithm):
         steps = (1 if getattr(self, "diversity_probe", True) else 0) if frozen else self.model_update_steps
         if steps > 0:
             scorer.check(self.dynamics)
+        fidelity_coef = getattr(self, "fidelity_coef", 0.0)  # zips of 0.2.0 and earlier have none
+        if not frozen and not self.dynamics.has_reference:
+            # the reference of the fidelity trust region and diagnostics: the ensemble as pre-trained
+            self.dynamics.set_reference()
         stats_list: list[dict[str, Any]] = []
         self.dynamics.train(not frozen)
         for _ in range(steps):
             with th.set_grad_enabled(not frozen):
-                mle = self._mle_loss()
+                batch = self.real_buffer.sample_transitions(self.dynamics_batch_size)
+                mle = self._mle_loss(batch)
                 start = self._diversity_start_states()
                 div_loss, div_stats = scorer.loss(self.dynamics, self.policy, start, self._termination)
             stats: dict[str, Any] = {**div_stats, "mle_loss": mle.detach() / self.dynamics.n_models}
             if not frozen:
                 # both losses summed over the elites: each model minimises its own L_MLE + lambda * L_div
-                weighted = self.diversity_coef * self.dynamics.n_models * div_loss
-                norms = self.dynamics.optimize({"mle": mle, "diversity": weighted})
+                losses = {"mle": mle, "diversity": self.diversity_coef * self.dynamics.n_models * div_loss}
+                if fidelity_coef > 0:
+                    fidelity = self.dynamics.fidelity_loss(batch.observations, batch.actions)
+                    losses["fidelity"] = fidelity_coef * fidelity
+                    stats["fidelity_loss"] = fidelity.detach() / self.dynamics.n_models
+                norms = self.dynamics.optimize(losses)
                 stats.update({f"{name}_grad_norm": norm for name, norm in norms.items()})
                 stats["grad_norm_ratio"] = norms["diversity"] / norms["mle"].clamp_min(1e-12)
             stats_list.append(stats)
         self.dynamics.eval()
         self.dynamics_stats = mean_statistics(stats_list, self.device)
-        if self.model_buffer is not None and len(self.model_buffer) > 0:
-            segments = self.model_buffer.sample(self.diversity_batch_size)
-            self.dynamics_stats.update(rollout_disagreement(self.dynamics, self.policy, segments))
+        self.dynamics_stats.update(self._model_diagnostics())
         for key, value in self.dynamics_stats.items():
             self.logger.record(f"dynamics/{key}", value)
+
+    def _model_diagnostics(self, n: int = 2048) -> dict[str, float]:
+        """
+        What the model update did, per elite and per dimension: fidelity on real data against the pre-trained elites
+        (when the models train) and the disagreement standardised by the data's spread, on real data and on the
+        model buffer's segment starts (off the data, up to ``rollout_horizon`` steps out).
+        """
+        real = self.real_buffer.sample_transitions(n)
+        data_var = self.real_buffer.observations.var(0, unbiased=False)
+        result: dict[str, float] = {}
+        if self.dynamics.has_reference:
+            ratios = self.dynamics.fidelity_ratios(real.observations, real.actions, real.next_observations, real.rewards)
+            result.update(fidelity_summary(ratios))
+        result["disagreement_std_data"] = standardized_disagreement(self.dynamics, real.observations, real.actions, data_var)
+        if self.model_buffer is not None and len(self.model_buffer) > 0:
+            segments = self.model_buffer.sample(self.diversity_batch_size)
+            result.update(rollout_disagreement(self.dynamics, self.policy, segments))
+            actions = self.policy.unscale_action_tensor(segments.actions[:, 0])
+            result["disagreement_std_model"] = standardized_disagreement(
+                self.dynamics, segments.observations[:, 0], actions, data_var
+            )
+        return result
 
     def pretrain_dynamics(self, progress_bar: bool = False) -> dict[str, Any]:
         """

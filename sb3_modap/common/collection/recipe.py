@@ -89,9 +89,10 @@ class _CheckpointEvaluation(BaseCallback):
             assert isinstance(self.model, SAC)
             save_to_pkl(tmp, self.model.replay_buffer)
         returns = evaluate_returns(self.eval_env, self.model, self.n_eval_episodes, self.deterministic, self.seed)
-        checkpoint = {"timesteps": self.num_timesteps, "path": str(path), "mean_return": float(returns.mean())}
+        mean_return = float(returns.mean())
+        checkpoint: dict[str, Any] = {"timesteps": self.num_timesteps, "path": str(path), "mean_return": mean_return}
         if self.refs is not None:
-            checkpoint["normalized"] = (checkpoint["mean_return"] - self.refs[0]) / (self.refs[1] - self.refs[0])
+            checkpoint["normalized"] = (mean_return - self.refs[0]) / (self.refs[1] - self.refs[0])
         self.checkpoints.append(checkpoint)
         state = {**self.run_settings, "timesteps": self.num_timesteps, "checkpoints": self.checkpoints}
         with atomic_path(self.save_dir / _TRAINING_STATE, "the recipe's training state") as tmp:
