@@ -179,6 +179,7 @@ class LocalRunner:
     """Runs the tasks one after the other in this process, in submission order."""
 
     slots = 1
+    description = "no Ray: one task at a time in this process"
 
     def __init__(self) -> None:
         self.queue: list[Task] = []
@@ -327,8 +328,7 @@ def run_suite(
     runner: LocalRunner | RayRunner = (
         RayRunner(address, cpus_per_job, gpus_per_job, num_cpus, max_retries) if use_ray else LocalRunner()
     )
-    if isinstance(runner, RayRunner):
-        log(f"[benchmark] {runner.description}")
+    log(f"[benchmark] {runner.description}")
     progress = Progress(len(todo), runner.slots, log, jobs[0].results_dir)
     waiting: dict[str, list[JobSpec]] = {spec.path: [] for spec in to_fit}
 
