@@ -62,3 +62,30 @@ def test_critic_and_encoder_shortcuts_equal_the_sb3_modules():
     encoder = model.actor.encoder
     unrolled = encoder.unroll(encoder.inputs(obs, actions), hidden)
     th.testing.assert_close(unrolled, encoder(obs, actions, hidden), rtol=0, atol=0)
+
+
+def _bc_error(model: MoDAP) -> float:
+    """Squared distance of the actor's mean action to the data's on real segments (their GRU states included)."""
+    batch = model.real_buffer.sample(256, generator=th.Generator().manual_seed(0))
+    previous = th.cat([batch.previous_actions.unsqueeze(1), batch.actions], dim=1)
+    with th.no_grad():
+        latent = model.actor.encoder(batch.observations, previous, batch.actor_hidden)[:, :-1]
+        obs = batch.observations[:, :-1]
+        mean = model.actor.act(obs.reshape(-1, obs.shape[-1]), latent.reshape(-1, latent.shape[-1]), True)
+    return float(
+        ((mean.reshape(batch.actions.shape) - batch.actions).square().sum(-1) * batch.masks).sum() / batch.masks.sum()
+    )
+
+
+def test_actor_bc_term_pulls_the_actor_to_the_data():
+    """With ``actor_bc_coef`` the actor's mean action moves to the data's; 0 (default) is plain SAC."""
+    models = {}
+    for coef in (0.0, 5.0):
+        models[coef] = MoDAP(
+            "MlpGruPolicy", "Pendulum-v1", seed=0, device="cpu", diversity_regularizer=None, actor_bc_coef=coef,
+            real_ratio=0.5, **TINY, policy_kwargs=dict(net_arch=[32], gru_hidden_size=8),
+        )  # fmt: skip
+        models[coef].learn(300)
+    assert _bc_error(models[5.0]) < 0.6 * _bc_error(models[0.0])
+    with pytest.raises(ValueError, match="actor_bc_coef"):
+        MoDAP("MlpGruPolicy", "Pendulum-v1", actor_bc_coef=-1.0)

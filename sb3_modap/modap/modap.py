@@ -87,6 +87,9 @@ class MoDAP(OfflineAlgorithm):
         data; dataset states until the buffer has segments)
     :param model_update_steps: ensemble gradient steps per iteration (with a regulariser)
     :param dynamics_batch_size: real transitions per MLE minibatch of the model updates
+    :param actor_bc_coef: weight of a behaviour-cloning term in the actor's loss (TD3+BC's, in SAC form): the squared
+        distance of the actor's mean action to the data's action on the minibatch's real segments, times the
+        minibatch's mean ``|Q|`` (so that the weight does not depend on the reward scale); 0 (default) for none
     :param uncertainty_penalty: MAPLE/MOPO reward penalty coefficient (0 for MoDAP, 0.25 for MAPLE's D4RL default)
     :param obs_clip_margin: rollout states are clipped to the data range widened by this fraction of its width
     :param dynamics: a pre-trained ``DynamicsEnsemble`` (or the path of one saved with ``DynamicsEnsemble.save``)
@@ -144,6 +147,7 @@ class MoDAP(OfflineAlgorithm):
         diversity_starts: str = "data",
         model_update_steps: int = 50,
         dynamics_batch_size: int = 256,
+        actor_bc_coef: float = 0.0,
         uncertainty_penalty: float = 0.0,
         obs_clip_margin: float = 0.1,
         dynamics: DynamicsEnsemble | str | None = None,
@@ -179,6 +183,7 @@ class MoDAP(OfflineAlgorithm):
         self.diversity_starts = args["diversity_starts"]
         self.model_update_steps, self.dynamics_batch_size = args["model_update_steps"], args["dynamics_batch_size"]
         self.uncertainty_penalty = args["uncertainty_penalty"]
+        self.actor_bc_coef = args["actor_bc_coef"]
         self.diversity_probe = bool(diversity_probe)
         self.dynamics_kwargs = dict(dynamics_kwargs or {})
         self.termination_fn = termination_fn
@@ -256,16 +261,21 @@ class MoDAP(OfflineAlgorithm):
         return self._real_buffer
 
     # ------------------------------------------------------------------ training
+    def _n_real(self, batch_size: int) -> int:
+        """How many of a minibatch's segments :meth:`_sample_batch` draws from the real data (they come first)."""
+        if self.model_buffer is None or len(self.model_buffer) == 0:
+            return batch_size
+        return round(self.real_ratio * batch_size)
+
     def _sample_batch(self, batch_size: int) -> SegmentSamples:
         """A SAC minibatch: ``real_ratio`` of real segments, the rest from the model buffer (all real while it is empty)."""
         real_buffer = self.real_buffer
-        if self.model_buffer is None or len(self.model_buffer) == 0:
+        n_real = self._n_real(batch_size)
+        if n_real == batch_size:
             return real_buffer.sample(batch_size)
-        n_real = round(self.real_ratio * batch_size)
+        assert self.model_buffer is not None
         parts = [real_buffer.sample(n_real)] if n_real > 0 else []
-        if n_real < batch_size:
-            parts.append(self.model_buffer.sample(batch_size - n_real))
-        return concat_segments(*parts)
+        return concat_segments(*parts, self.model_buffer.sample(batch_size - n_real))
 
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         """
@@ -281,8 +291,12 @@ class MoDAP(OfflineAlgorithm):
         # penalised rewards go below the data's: no lower bound then, or it would undo the penalty
         q_low = self.dynamics.reward_low.clamp(max=0.0) / (1.0 - self.gamma) if self.uncertainty_penalty == 0 else -th.inf
         q_high = self.dynamics.reward_high.clamp(min=0.0) / (1.0 - self.gamma)
-        stats: dict[str, list[th.Tensor]] = {"actor_loss": [], "critic_loss": [], "ent_coef": [], "ent_coef_loss": []}
+        stats: dict[str, list[th.Tensor]] = {
+            "actor_loss": [], "critic_loss": [], "ent_coef": [], "ent_coef_loss": [], "actor_bc_loss": []
+        }  # fmt: skip
+        actor_bc_coef = getattr(self, "actor_bc_coef", 0.0)  # zips of 0.2.0 and earlier have none
         for _ in range(gradient_steps):
+            n_real = self._n_real(batch_size)
             batch = self._sample_batch(batch_size)
             # GRU inputs at each step: [s_t, a_{t-1}], t = 0..k
             previous = th.cat([batch.previous_actions.unsqueeze(1), batch.actions], dim=1)
@@ -315,6 +329,15 @@ class MoDAP(OfflineAlgorithm):
 
             q_pi = self.critic(obs, critic_latent[:, :-1].detach(), actions_pi).min(dim=0).values
             actor_loss = masked_mean(ent_coef * log_prob - q_pi, mask)
+            if actor_bc_coef > 0 and n_real > 0:
+                # TD3+BC in SAC form, on the real segments: the mean action against the data's (both in [-1, 1])
+                real_obs, real_latent = obs[:n_real], actor_latent[:n_real, :-1]
+                real_mean = self.actor.act(
+                    real_obs.reshape(-1, real_obs.shape[-1]), real_latent.reshape(-1, real_latent.shape[-1]), True
+                ).reshape(batch.actions[:n_real].shape)
+                bc_loss = masked_mean((real_mean - batch.actions[:n_real]).square().sum(-1), mask[:n_real])
+                actor_loss = actor_loss + actor_bc_coef * masked_mean(q_pi.abs(), mask).detach() * bc_loss
+                stats["actor_bc_loss"].append(bc_loss.detach())
             self.actor.optimizer.zero_grad()
             # gradients of the actor's parameters only: the critics' weight gradients would be thrown away
             actor_params = [p for group in self.actor.optimizer.param_groups for p in group["params"]]
