@@ -87,9 +87,10 @@ class MoDAP(OfflineAlgorithm):
         data; dataset states until the buffer has segments)
     :param model_update_steps: ensemble gradient steps per iteration (with a regulariser)
     :param dynamics_batch_size: real transitions per MLE minibatch of the model updates
-    :param actor_bc_coef: weight of a behaviour-cloning term in the actor's loss (TD3+BC's, in SAC form): the squared
-        distance of the actor's mean action to the data's action on the minibatch's real segments, times the
-        minibatch's mean ``|Q|`` (so that the weight does not depend on the reward scale); 0 (default) for none
+    :param actor_bc_coef: weight of a behaviour-cloning term in the actor's loss (TD3+BC's, in SAC form): the mean
+        squared distance of the actor's mean action to the data's action (squashed units) on the minibatch's real
+        segments, times the minibatch's mean ``|Q|`` (so that the weight does not depend on the reward scale);
+        ``1 / alpha`` is TD3+BC's ``alpha`` (0.4 for its 2.5); 0 (default) for none
     :param uncertainty_penalty: MAPLE/MOPO reward penalty coefficient (0 for MoDAP, 0.25 for MAPLE's D4RL default)
     :param obs_clip_margin: rollout states are clipped to the data range widened by this fraction of its width
     :param dynamics: a pre-trained ``DynamicsEnsemble`` (or the path of one saved with ``DynamicsEnsemble.save``)
@@ -335,7 +336,7 @@ class MoDAP(OfflineAlgorithm):
                 real_mean = self.actor.act(
                     real_obs.reshape(-1, real_obs.shape[-1]), real_latent.reshape(-1, real_latent.shape[-1]), True
                 ).reshape(batch.actions[:n_real].shape)
-                bc_loss = masked_mean((real_mean - batch.actions[:n_real]).square().sum(-1), mask[:n_real])
+                bc_loss = masked_mean((real_mean - batch.actions[:n_real]).square().mean(-1), mask[:n_real])
                 actor_loss = actor_loss + actor_bc_coef * masked_mean(q_pi.abs(), mask).detach() * bc_loss
                 stats["actor_bc_loss"].append(bc_loss.detach())
             self.actor.optimizer.zero_grad()
