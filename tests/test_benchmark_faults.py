@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -16,6 +17,7 @@ import minari
 import pytest
 from test_modap import make_pendulum_dataset
 
+from sb3_modap import MoDAP
 from sb3_modap.benchmark import build_suite, run_suite
 
 # tiny jobs slowed down to a few seconds each (larger minibatches, more evaluation episodes), so that a fault lands mid-job
@@ -154,3 +156,31 @@ def test_cluster_killed_worker_and_lost_node(dataset, reference, cluster, tmp_pa
     assert finished[killed_job]["attempts"] >= 2
     # progress lines a user reads: one per running job, with its step, score, rate and ETA
     assert "updates/s, ETA" in out and f"job {killed_job}: step" in out
+
+
+def test_corrupted_checkpoint_is_an_error_not_a_result(dataset, tmp_path, monkeypatch):
+    """A checkpoint zip that cannot be read fails the job with an error naming it and what to do; it is never read as a
+    shorter run. After the folder is deleted, the job runs again from scratch."""
+    jobs, ensembles = build_suite(
+        [dataset.spec.dataset_id], ["maple"], [0], str(tmp_path), protocol="tiny", steps=50, eval_freq=25,
+        eval_episodes=1,
+    )  # fmt: skip
+    train = MoDAP.train
+
+    def crash_after_the_first_checkpoint(self, gradient_steps, batch_size=256):
+        if self.num_timesteps >= 30:
+            raise RuntimeError("killed")
+        return train(self, gradient_steps, batch_size)
+
+    monkeypatch.setattr(MoDAP, "train", crash_after_the_first_checkpoint)
+    [crashed] = run_suite(jobs, ensembles, use_ray=False, log=lambda line: None)
+    assert crashed["status"] == "failed" and crashed["host"]
+    monkeypatch.setattr(MoDAP, "train", train)
+    checkpoint = Path(jobs[0].checkpoint_dir) / "model.zip"
+    checkpoint.write_bytes(checkpoint.read_bytes()[:100])  # truncated, as a disk fault would leave it
+    [failed] = run_suite(jobs, ensembles, use_ray=False, log=lambda line: None)
+    assert failed["status"] == "failed"
+    assert str(checkpoint) in failed["error"] and "delete" in failed["error"]
+    shutil.rmtree(jobs[0].checkpoint_dir)
+    [result] = run_suite(jobs, ensembles, use_ray=False, log=lambda line: None)
+    assert result["status"] == "done" and result["resumed_from"] is None and result["steps"] == 50

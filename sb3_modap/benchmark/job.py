@@ -113,7 +113,12 @@ def _plain(value: Any) -> Any:
 
 
 def _failure(exc: BaseException) -> dict[str, Any]:
-    return {"status": "failed", "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}
+    return {
+        "status": "failed",
+        "error": f"{type(exc).__name__}: {exc}",
+        "traceback": traceback.format_exc(),
+        "host": socket.gethostname(),
+    }
 
 
 # ---------------------------------------------------------------------- ensembles
@@ -289,13 +294,20 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
     :return: the result: the normalised-score curve, the final score, timings, settings and provenance
     """
     from sb3_modap import MoDAP
-    from sb3_modap.common.data import make_env_from_dataset, resolve_dataset
+    from sb3_modap.common.data import DatasetError, make_env_from_dataset, resolve_dataset
 
     started = time.time()
     _set_threads()
     os.makedirs(spec.checkpoint_dir, exist_ok=True)
     paths = {name: os.path.join(spec.checkpoint_dir, name) for name in (MODEL_FILE, STATE_FILE)}
-    dataset = resolve_dataset(spec.dataset)
+    try:
+        dataset = resolve_dataset(spec.dataset)
+    except (DatasetError, ValueError, FileNotFoundError) as exc:
+        where = os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets (the default)")
+        raise DatasetError(
+            f"On node {socket.gethostname()} (MINARI_DATASETS_PATH={where}): {exc}. Every node needs the dataset:"
+            " the same Minari store, or MINARI_DATASETS_PATH set to a shared folder where Ray is started on it."
+        ) from exc
     env, eval_env = make_env_from_dataset(dataset), Monitor(make_env_from_dataset(dataset, eval_env=True))
     status, _ = job_status(spec)
     state = read_json(paths[STATE_FILE]) if status != "new" else None
@@ -309,7 +321,13 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
         state = {"curve": [], "wall_s": 0.0, "train_s": 0.0, "eval_s": 0.0, "trained_steps": 0, "attempts": 0}
         resumed_from, buffer = None, "n/a"
     else:
-        model = MoDAP.load(paths[MODEL_FILE], env=env, dataset=dataset, device=spec.device)
+        try:
+            model = MoDAP.load(paths[MODEL_FILE], env=env, dataset=dataset, device=spec.device)
+        except Exception as exc:  # a zip that cannot be read must never pass as a shorter run
+            raise RuntimeError(
+                f"The checkpoint {paths[MODEL_FILE]} cannot be read ({type(exc).__name__}: {exc}); delete"
+                f" {spec.checkpoint_dir} to restart this job from scratch"
+            ) from exc
         resumed_from = model.num_timesteps
         state["curve"] = [point for point in state["curve"] if point["step"] <= resumed_from]
         buffer = "regenerated"  # MoDAP regenerates rollouts for a resumed run whose buffer was not saved
