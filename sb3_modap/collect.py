@@ -223,7 +223,8 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
         checkpoint_freq=args.checkpoint_freq,
         n_eval_episodes=args.n_eval_episodes or 10,
         n_trajectories=n_trajectories,
-        datasets=tuple(args.datasets or RECIPE_DATASETS),
+        # --stop-at-medium has no expert: its default datasets are the others
+        datasets=tuple(args.datasets or [name for name in RECIPE_DATASETS if not (args.stop_at_medium and "expert" in name)]),
         medium_fraction=args.medium_fraction,
         deterministic=args.deterministic,
         seed=args.seed or 0,

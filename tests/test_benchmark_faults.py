@@ -136,10 +136,16 @@ def test_cluster_killed_worker_and_lost_node(dataset, reference, cluster, tmp_pa
         command(dataset, results, "--address", cluster.address, "--max-retries", "3"),
         env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
-    running = wait_for(lambda: len(job_progress(results)) == 2 and past_step(results, EVAL_FREQ)(), process)
+
+    def both_running_one_mid_run() -> dict:
+        progress = job_progress(results)
+        mid_run = {job: p for job, p in progress.items() if EVAL_FREQ <= p["step"] <= STEPS - 2 * EVAL_FREQ}
+        return {"all": progress, "mid_run": mid_run} if len(progress) == 2 and mid_run else {}
+
+    found = wait_for(both_running_one_mid_run, process)
     # both jobs run at once, one per node
-    assert len({p["pid"] for p in job_progress(results).values()}) == 2
-    killed_job, killed = next(iter(running.items()))
+    assert len({p["pid"] for p in found["all"].values()}) == 2
+    killed_job, killed = next(iter(found["mid_run"].items()))
     os.kill(killed["pid"], signal.SIGKILL)
 
     # the killed job resumes (a second attempt reports, or has already finished), then the worker node goes

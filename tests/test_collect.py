@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from sb3_contrib import RecurrentPPO
 from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.save_util import load_from_pkl
 
 from sb3_modap.collect import main
 from sb3_modap.common.collection import (
@@ -21,6 +22,7 @@ from sb3_modap.common.collection import (
     recipe,
     reference_scores,
 )
+from sb3_modap.common.collection.episodes import replay_buffer_episodes
 from sb3_modap.common.collection.recipe import _choose_medium
 from sb3_modap.common.embedded import (
     EMBEDDED_BEHAVIOUR_RETURNS,
@@ -351,12 +353,26 @@ def test_d4rl_recipe_resumes_after_interruption(tmp_path, monkeypatch, expert_ab
     # The first two evaluations are the interrupted run's, kept, not redone.
     assert [c["mean_return"] for c in summary["checkpoints"][:2]] == [c["mean_return"] for c in state["checkpoints"]]
     medium_steps = summary["medium_checkpoint"]["timesteps"]
-    episodes = check_episodes(datasets["medium-replay"], medium_steps)
-    lengths = [len(e) for e in episodes]
-    if medium_steps > 300:
-        # Pendulum's 200-step episodes, cut by the interruption at step 300 and restarted there.
-        assert lengths[:3] == [200, 100, 150] and bool(episodes[1].truncations[-1])
-        assert not np.allclose(episodes[2].observations[0], episodes[1].observations[-1])
+    check_episodes(datasets["medium-replay"], medium_steps)
+    # the run's own replay buffer: Pendulum's 200-step episodes, cut by the interruption at step 300 and restarted
+    state = json.loads((tmp_path / "training.json").read_text())
+    assert state["finished"] and state["trained_steps"] == 450
+    buffers = sorted((tmp_path / "checkpoints").glob("replay_buffer_*_steps.pkl"))
+    assert [path.name for path in buffers] == ["replay_buffer_450_steps.pkl"]  # older ones were removed
+    buffer = load_from_pkl(buffers[0])
+    episodes = replay_buffer_episodes(buffer, 450, SAC.load(tmp_path / "expert.zip").policy)
+    assert [len(e) for e in episodes] == [200, 100, 150] and bool(episodes[1].truncations[-1])
+    assert not np.allclose(episodes[2].observations[0], episodes[1].observations[-1])
+    # a rerun of a finished run trains nothing more: its expert is the same file
+    before = (tmp_path / "expert.zip").read_bytes()
+    with pytest.warns(UserWarning, match="No checkpoint reached"):
+        d4rl_recipe("Pendulum-v1", "test/resumed-again", **settings)
+    assert (tmp_path / "expert.zip").read_bytes() == before
+    # a larger budget goes on from the last checkpoint, in a replay buffer grown to it
+    with pytest.warns(UserWarning, match="No checkpoint reached"):
+        d4rl_recipe("Pendulum-v1", "test/resumed-longer", **{**settings, "train_steps": 600})
+    longer = json.loads((tmp_path / "training.json").read_text())
+    assert [c["timesteps"] for c in longer["checkpoints"]] == [150, 300, 450, 600] and longer["trained_steps"] == 600
 
     with pytest.raises(ValueError, match="other settings"):
         d4rl_recipe("Pendulum-v1", "test/resumed-other", **{**settings, "seed": 1})

@@ -132,6 +132,11 @@ def test_fidelity_reference_is_saved_and_measured(tmp_path):
             dynamics = type(model.dynamics).load(str(path), device="cpu")
         assert dynamics.has_reference
         assert dynamics.fidelity_loss(batch.observations, batch.actions).item() == pytest.approx(moved, rel=1e-5)
+    # the reference moves with the ensemble (buffers), and copies keep it
+    copied = model.dynamics.copy_for(3, 1, "cpu")
+    assert copied.has_reference and copied.fidelity_loss(batch.observations, batch.actions).item() == pytest.approx(moved)
+    copied.double()
+    assert all(buffer.dtype == th.float64 for buffer in copied.reference.buffers())
     ratios = model.dynamics.fidelity_ratios(batch.observations, batch.actions, batch.next_observations, batch.rewards)
     assert ratios.shape == (2, 4) and bool((ratios > 0).all())
     assert set(model.dynamics_stats) >= {"fidelity_worst_ratio", "fidelity_worst_dim", "disagreement_std_data"}

@@ -88,6 +88,8 @@ def main(argv: list[str] | None = None) -> int:
     :return: the exit status: 0 when every job finished, 1 when one failed
     """
     args = make_parser().parse_args(argv)
+    if args.max_retries < 0:
+        raise SystemExit(f"--max-retries must be 0 or more, got {args.max_retries}")
     if args.no_ray and args.address:
         raise SystemExit("--no-ray and --address exclude each other")
     # Ray jobs without a GPU of their own run on the CPU: "auto" would put every one on the node's GPU

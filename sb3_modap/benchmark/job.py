@@ -5,11 +5,13 @@ from __future__ import annotations
 import functools
 import json
 import os
+import pickle
 import platform
 import socket
 import subprocess
 import time
 import traceback
+import zipfile
 from collections.abc import Callable
 from typing import Any
 
@@ -206,7 +208,8 @@ class BenchmarkEvalCallback(EvalCallback):
         self.log_path = self.partial_path
 
     def _seed_episodes(self) -> None:
-        self.eval_env.seed(self.seed + self.num_timesteps)
+        assert self.model is not None
+        self.eval_env.seed(self.seed + self.model.num_timesteps)
 
     def _on_training_start(self) -> None:
         if self.num_timesteps == 0:
@@ -281,6 +284,36 @@ def job_status(spec: JobSpec) -> tuple[str, dict[str, Any] | None]:
     return ("resume" if resumable else "new"), result
 
 
+def _dataset_on_this_node(dataset_id: str) -> Any:
+    """The job's dataset, or an error that names this node and where it looked."""
+    from sb3_modap.common.data import DatasetError, resolve_dataset
+
+    try:
+        return resolve_dataset(dataset_id)
+    except (DatasetError, ValueError, FileNotFoundError) as exc:
+        where = os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets (the default)")
+        raise DatasetError(
+            f"On node {socket.gethostname()} (MINARI_DATASETS_PATH={where}): {exc}. Every node needs the dataset:"
+            " the same Minari store, or MINARI_DATASETS_PATH set to a shared folder where Ray is started on it."
+        ) from exc
+
+
+def _load_checkpoint(path: str, spec: JobSpec, env: gym.Env, dataset: Any) -> Any:
+    """The job's checkpoint; one that cannot be read is an error naming it, never a shorter run."""
+    from sb3_modap import MoDAP
+    from sb3_modap.common.data import DatasetError
+
+    try:
+        return MoDAP.load(path, env=env, dataset=dataset, device=spec.device)
+    except (DatasetError, th.OutOfMemoryError):
+        raise  # not the checkpoint's fault
+    except (zipfile.BadZipFile, EOFError, pickle.UnpicklingError, KeyError, ValueError, RuntimeError) as exc:
+        raise RuntimeError(
+            f"The checkpoint {path} cannot be read ({type(exc).__name__}: {exc}); delete {spec.checkpoint_dir} to"
+            " restart this job from scratch"
+        ) from exc
+
+
 def run_job(spec: JobSpec) -> dict[str, Any]:
     """
     Run one job: train from its last checkpoint (or from scratch), evaluating every ``spec.eval_freq`` steps.
@@ -294,20 +327,13 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
     :return: the result: the normalised-score curve, the final score, timings, settings and provenance
     """
     from sb3_modap import MoDAP
-    from sb3_modap.common.data import DatasetError, make_env_from_dataset, resolve_dataset
+    from sb3_modap.common.data import make_env_from_dataset
 
     started = time.time()
     _set_threads()
     os.makedirs(spec.checkpoint_dir, exist_ok=True)
     paths = {name: os.path.join(spec.checkpoint_dir, name) for name in (MODEL_FILE, STATE_FILE)}
-    try:
-        dataset = resolve_dataset(spec.dataset)
-    except (DatasetError, ValueError, FileNotFoundError) as exc:
-        where = os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets (the default)")
-        raise DatasetError(
-            f"On node {socket.gethostname()} (MINARI_DATASETS_PATH={where}): {exc}. Every node needs the dataset:"
-            " the same Minari store, or MINARI_DATASETS_PATH set to a shared folder where Ray is started on it."
-        ) from exc
+    dataset = _dataset_on_this_node(spec.dataset)
     env, eval_env = make_env_from_dataset(dataset), Monitor(make_env_from_dataset(dataset, eval_env=True))
     status, _ = job_status(spec)
     state = read_json(paths[STATE_FILE]) if status != "new" else None
@@ -321,13 +347,7 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
         state = {"curve": [], "wall_s": 0.0, "train_s": 0.0, "eval_s": 0.0, "trained_steps": 0, "attempts": 0}
         resumed_from, buffer = None, "n/a"
     else:
-        try:
-            model = MoDAP.load(paths[MODEL_FILE], env=env, dataset=dataset, device=spec.device)
-        except Exception as exc:  # a zip that cannot be read must never pass as a shorter run
-            raise RuntimeError(
-                f"The checkpoint {paths[MODEL_FILE]} cannot be read ({type(exc).__name__}: {exc}); delete"
-                f" {spec.checkpoint_dir} to restart this job from scratch"
-            ) from exc
+        model = _load_checkpoint(paths[MODEL_FILE], spec, env, dataset)
         resumed_from = model.num_timesteps
         state["curve"] = [point for point in state["curve"] if point["step"] <= resumed_from]
         buffer = "regenerated"  # MoDAP regenerates rollouts for a resumed run whose buffer was not saved
@@ -457,7 +477,10 @@ def failed_result(spec: JobSpec, failure: dict[str, Any]) -> dict[str, Any]:
 
 def run_job_safely(spec: JobSpec) -> dict[str, Any]:
     """:func:`run_job`, with an error reported in the returned (and written) result instead of raised."""
+    progress_path = os.path.join(spec.checkpoint_dir, JOB_PROGRESS_FILE)
     try:
         return run_job(spec)
     except Exception as exc:
+        if os.path.exists(progress_path):
+            os.remove(progress_path)  # no stale step or pid for the next attempt's progress lines
         return failed_result(spec, _failure(exc))

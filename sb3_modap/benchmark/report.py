@@ -109,7 +109,7 @@ def write_table(results: list[dict[str, Any]], path: str, data_scores: dict[str,
     failed = [r for r in results if r.get("status") != "done"]
     if failed:
         lines += ["", f"{len(failed)} failed job(s) (rerun the same command to retry them):", ""]
-        lines += [f"- `{r.get('job_id', '?')}`: {(str(r.get('error')) or 'unknown error').splitlines()[0]}" for r in failed]
+        lines += [f"- `{r.get('job_id', '?')}`: {str(r.get('error') or 'unknown error').splitlines()[0]}" for r in failed]
     text = "\n".join(lines) + "\n"
     with atomic_path(path, "the results table") as tmp:
         tmp.write_text(text)

@@ -115,10 +115,12 @@ class Progress:
             )
         return lines
 
-    def eta(self) -> float | None:
+    def eta(self, waiting_steps: int = 0) -> float | None:
         """
         Seconds left: the running jobs' remaining steps at their own rates, then the queued jobs' steps at the mean
         rate over the slots (the mean duration of finished jobs where no rate is known yet).
+
+        :param waiting_steps: steps of the jobs not submitted yet (their ensemble is being fitted)
         """
         remaining = self.total - self.done - self.failed
         if remaining == 0:
@@ -136,7 +138,7 @@ class Progress:
         if rates:
             rate = sum(rates) / len(rates)
             running_left += [spec.steps / rate for spec in unreported]  # started, no evaluation yet
-            queued_s = sum(spec.steps for spec in queued) / rate / self.slots
+            queued_s = (sum(spec.steps for spec in queued) + waiting_steps) / rate / self.slots
             return max(running_left, default=0.0) + queued_s
         if not self.durations:
             return None
@@ -145,16 +147,17 @@ class Progress:
         left = max((max(mean - age, 0.0) for age in ages), default=0.0)
         return left + mean * math.ceil(max(remaining - len(ages), 0) / self.slots)
 
-    def report(self, waiting: int = 0) -> None:
+    def report(self, waiting: list[JobSpec] | None = None) -> None:
         """
         Print the progress lines (and keep them in ``progress.json``).
 
         :param waiting: jobs not submitted yet (their ensemble is being fitted), counted as queued
         """
+        waiting = waiting or []
         running = min(len(self.pending), self.slots)
-        queued = len(self.pending) - running + waiting
+        queued = len(self.pending) - running + len(waiting)
         fitting = sum(1 for name, _ in self._running() if name.startswith("ensemble:"))
-        eta = self.eta()
+        eta = self.eta(sum(spec.steps for spec in waiting))
         eta_text = "unknown (no job has reported a rate yet)" if eta is None else _format_duration(eta)
         jobs_running = running - fitting
         what = f"{jobs_running} running" + (f", {fitting} ensemble(s) pre-training" if fitting else "")
@@ -344,7 +347,7 @@ def run_suite(
                 waiting[job.ensemble].append(job)
             else:
                 submit(("job", job))
-        progress.report(waiting=sum(map(len, waiting.values())))
+        progress.report(waiting=[job for jobs in waiting.values() for job in jobs])
         last_report = time.time()
         while runner.pending:
             finished = runner.wait(timeout=progress_interval)
@@ -377,7 +380,7 @@ def run_suite(
                     )
                     log(f"[benchmark] job {spec.job_id}: {summary}")
             if finished or time.time() - last_report >= progress_interval:
-                progress.report(waiting=sum(map(len, waiting.values())))
+                progress.report(waiting=[job for jobs in waiting.values() for job in jobs])
                 last_report = time.time()
     finally:
         runner.close()

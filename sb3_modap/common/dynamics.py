@@ -60,6 +60,11 @@ class EnsembleLinear(nn.Module):
         return th.baddbmm(bias, x, weight)
 
 
+def _reference_name(parameter: str) -> str:
+    """The buffer of the fidelity reference that holds a copy of ``parameter`` (buffer names cannot hold dots)."""
+    return "p__" + parameter.replace(".", "__")
+
+
 class DynamicsEnsemble(nn.Module):
     """
     Probabilistic ensemble predicting a diagonal Gaussian over ``[next_obs - obs, reward]`` from ``[obs, action]``.
@@ -99,6 +104,8 @@ class DynamicsEnsemble(nn.Module):
     fitted: th.Tensor
     hidden_layers: nn.ModuleList
     output_layer: EnsembleLinear
+    reference: nn.Module
+    reference_set: th.Tensor
 
     def __init__(
         self,
@@ -150,8 +157,13 @@ class DynamicsEnsemble(nn.Module):
         self.register_buffer("holdout_mse_by_dim", th.full((n_init_models, obs_dim + 1), np.nan))
         self.register_buffer("fitted", th.tensor(False))
         self.holdout_indices: np.ndarray | None = None
-        # the frozen copy that fidelity is measured against (set_reference): parameters and their holdout errors
-        self._reference: dict[str, Any] | None = None
+        # the frozen copy that fidelity is measured against (set_reference): every parameter and the elites' holdout
+        # errors, as buffers (saved, loaded and moved with the ensemble; never optimised)
+        self.reference = nn.Module()
+        for name, param in self.named_parameters():
+            self.reference.register_buffer(_reference_name(name), th.zeros_like(param))
+        self.reference.register_buffer("mse_by_dim", th.ones(n_models, obs_dim + 1))
+        self.register_buffer("reference_set", th.tensor(False))
         self.optimizer = self.make_optimizer()
         self.to(get_device(device))
 
@@ -159,22 +171,10 @@ class DynamicsEnsemble(nn.Module):
         # ensembles saved by 0.1.0 have neither per-dimension holdout errors nor the data's mean reward: unknown (NaN)
         for name in ("holdout_mse_by_dim", "data_reward_mean"):
             state_dict.setdefault(prefix + name, getattr(self, name).clone())
-        # and ensembles saved before the fidelity reference have none
-        state_dict.setdefault(prefix + "_extra_state", None)
+        # and ensembles saved before the fidelity reference have none (reference_set stays False)
+        for name, value in [*self.reference.named_buffers(prefix="reference"), ("reference_set", self.reference_set)]:
+            state_dict.setdefault(prefix + name, value.clone())
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
-
-    def get_extra_state(self) -> dict[str, Any] | None:
-        return self._reference
-
-    def set_extra_state(self, state: dict[str, Any] | None) -> None:
-        if state is None:
-            self._reference = None
-            return
-        device = self.holdout_mse.device
-        self._reference = {
-            "params": {name: value.to(device) for name, value in state["params"].items()},
-            "mse_by_dim": state["mse_by_dim"].to(device),
-        }
 
     def forward(
         self, obs: th.Tensor, actions: th.Tensor, members: th.Tensor | str | None = "elites"
@@ -185,7 +185,7 @@ class DynamicsEnsemble(nn.Module):
     # ------------------------------------------------------------------ fidelity to a frozen reference
     @property
     def has_reference(self) -> bool:
-        return self._reference is not None
+        return bool(self.reference_set)
 
     def set_reference(self) -> None:
         """
@@ -198,19 +198,25 @@ class DynamicsEnsemble(nn.Module):
             raise ValueError(
                 "The ensemble has no holdout errors to scale its fidelity by: fit it, or call set_holdout_errors(data)."
             )
-        self._reference = {
-            "params": {name: param.detach().clone() for name, param in self.named_parameters()},
-            "mse_by_dim": self.holdout_mse_by_dim[self.elite_indices].detach().clone(),
-        }
+        with th.no_grad():
+            for name, param in self.named_parameters():
+                self._reference_buffer(_reference_name(name)).copy_(param)
+            self._reference_buffer("mse_by_dim").copy_(self.holdout_mse_by_dim[self.elite_indices])
+            self.reference_set.fill_(True)
 
-    def _reference_state(self) -> dict[str, Any]:
-        if self._reference is None:
+    def _reference_buffer(self, name: str) -> th.Tensor:
+        buffer = self.reference.get_buffer(name)
+        assert isinstance(buffer, th.Tensor)
+        return buffer
+
+    def _require_reference(self) -> None:
+        if not self.has_reference:
             raise ValueError("The ensemble has no fidelity reference: call set_reference() first")
-        return self._reference
 
     def reference_mean(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """The reference elites' mean prediction of the normalised target: ``(n_models, batch, obs_dim + 1)``."""
-        params = self._reference_state()["params"]
+        self._require_reference()
+        params = {name: self._reference_buffer(_reference_name(name)) for name, _ in self.named_parameters()}
         with th.no_grad():
             mean, _ = th.func.functional_call(self, params, (obs, actions), strict=False)
         return mean
@@ -228,10 +234,9 @@ class DynamicsEnsemble(nn.Module):
         :param actions: ``(batch, action_dim)`` in the env's units
         :return: scalar, with gradients into the elites
         """
-        reference = self._reference_state()
         mean, _ = self.forward_normalized(obs, actions)
         move = (mean - self.reference_mean(obs, actions)).square().mean(1)  # (n_models, obs_dim + 1)
-        return (move / reference["mse_by_dim"].clamp_min(1e-12)).sum()
+        return (move / self._reference_buffer("mse_by_dim").clamp_min(1e-12)).sum()
 
     @th.no_grad()
     def fidelity_ratios(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor, rewards: th.Tensor) -> th.Tensor:

@@ -77,9 +77,10 @@ class MoDAP(OfflineAlgorithm):
     :param fidelity_coef: weight of the trust region that keeps every elite faithful on the data while the
         regulariser moves it: each elite's squared move from its pre-trained mean prediction on the MLE minibatch,
         per dimension over that dimension's pre-trained holdout MSE, summed
-        (:meth:`DynamicsEnsemble.fidelity_loss`). The MI loss can gain at most ``diversity_coef * log(n_models)``
-        per elite, so no elite-dimension moves more than that over ``fidelity_coef`` of its holdout MSE
-        (``docs/diversity.md``); 0 turns it off (0.2.0's ``"mi"``)
+        (:meth:`DynamicsEnsemble.fidelity_loss`). The MI loss gains at most ``diversity_coef * n_models *
+        log(n_models)`` in all, so no elite-dimension's mean squared move exceeds that over ``fidelity_coef`` of its
+        holdout MSE (a loose worst case; the measured frontier is in ``docs/diversity.md``); 0 turns it off (0.2.0's
+        ``"mi"``)
     :param diversity_batch_size: start states per diversity-loss evaluation
     :param diversity_starts: where the diversity loss's rollouts start: ``"data"`` (dataset states, where ``L_MLE``
         also holds the models) or ``"model"`` (the start states of the model buffer's segments: where the policies of
@@ -444,7 +445,10 @@ class MoDAP(OfflineAlgorithm):
         (when the models train) and the disagreement standardised by the data's spread, on real data and on the
         model buffer's segment starts (off the data, up to ``rollout_horizon`` steps out).
         """
-        real = self.real_buffer.sample_transitions(n)
+        # a generator of its own, seeded by the update count: the diagnostics draw nothing from the training's
+        # random streams (a run with them is the run without them) and a resumed run draws the same
+        generator = th.Generator(device=self.device).manual_seed(int(self.seed or 0) + self._n_updates)
+        real = self.real_buffer.sample_transitions(n, generator=generator)
         data_var = self.real_buffer.observations.var(0, unbiased=False)
         result: dict[str, float] = {}
         if self.dynamics.has_reference:
@@ -452,7 +456,7 @@ class MoDAP(OfflineAlgorithm):
             result.update(fidelity_summary(ratios))
         result["disagreement_std_data"] = standardized_disagreement(self.dynamics, real.observations, real.actions, data_var)
         if self.model_buffer is not None and len(self.model_buffer) > 0:
-            segments = self.model_buffer.sample(self.diversity_batch_size)
+            segments = self.model_buffer.sample(self.diversity_batch_size)  # the global stream, as 0.2.0 drew it
             result.update(rollout_disagreement(self.dynamics, self.policy, segments))
             actions = self.policy.unscale_action_tensor(segments.actions[:, 0])
             result["disagreement_std_model"] = standardized_disagreement(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import shutil
 import warnings
@@ -30,9 +31,17 @@ __all__ = ["d4rl_recipe"]
 
 # Evaluation episodes use reset seeds far from the collection ones so they never share initial states.
 _EVAL_SEED_OFFSET = 1_000_000
-# Files of a resumable training run, beside its checkpoints.
+# Files of a resumable training run: its state beside the checkpoints, each checkpoint's replay buffer named by its step
 _TRAINING_STATE = "training.json"
-_REPLAY_BUFFER = "replay_buffer.pkl"
+
+
+def _buffer_name(timesteps: int) -> str:
+    return f"replay_buffer_{timesteps}_steps.pkl"
+
+
+def _json_safe(value: Any) -> Any:
+    """``value`` as JSON keeps it (tuples as lists, classes as their repr): how settings are stored and compared."""
+    return json.loads(json.dumps(value, default=repr))
 
 
 class _CheckpointEvaluation(BaseCallback):
@@ -70,7 +79,9 @@ class _CheckpointEvaluation(BaseCallback):
         self.run_settings = dict(run_settings or {})
         done = self.checkpoints[-1]["timesteps"] if self.checkpoints else 0
         self.next_checkpoint = (done // freq + 1) * freq
-        self.stop = False
+        # a run interrupted right after its medium checkpoint stops at once when resumed
+        reached = self.checkpoints[-1].get("normalized", -np.inf) if self.checkpoints else -np.inf
+        self.stop = stop_fraction is not None and reached >= stop_fraction
 
     def _on_step(self) -> bool:
         return not self.stop
@@ -85,18 +96,23 @@ class _CheckpointEvaluation(BaseCallback):
         path = checkpoint_dir / f"sac_{self.num_timesteps}_steps.zip"
         with atomic_path(path, "the SAC checkpoint") as tmp:
             self.model.save(tmp)
-        with atomic_path(checkpoint_dir / _REPLAY_BUFFER, "the SAC replay buffer") as tmp:
+        buffer = checkpoint_dir / _buffer_name(self.num_timesteps)
+        with atomic_path(buffer, "the SAC replay buffer") as tmp:
             assert isinstance(self.model, SAC)
             save_to_pkl(tmp, self.model.replay_buffer)
         returns = evaluate_returns(self.eval_env, self.model, self.n_eval_episodes, self.deterministic, self.seed)
         mean_return = float(returns.mean())
-        checkpoint: dict[str, Any] = {"timesteps": self.num_timesteps, "path": str(path), "mean_return": mean_return}
+        checkpoint: dict[str, Any] = {
+            "timesteps": self.num_timesteps, "path": str(path), "replay_buffer": str(buffer), "mean_return": mean_return
+        }  # fmt: skip
         if self.refs is not None:
             checkpoint["normalized"] = (mean_return - self.refs[0]) / (self.refs[1] - self.refs[0])
         self.checkpoints.append(checkpoint)
-        state = {**self.run_settings, "timesteps": self.num_timesteps, "checkpoints": self.checkpoints}
-        with atomic_path(self.save_dir / _TRAINING_STATE, "the recipe's training state") as tmp:
-            tmp.write_text(json.dumps(state, indent=2))
+        _write_state(self.save_dir, {**self.run_settings, "timesteps": self.num_timesteps, "checkpoints": self.checkpoints})
+        # the state names this step's buffer now: older ones are no longer needed (one buffer is all of the run)
+        for old in checkpoint_dir.glob(_buffer_name(0).replace("0", "*")):
+            if old != buffer:
+                old.unlink()
         if self.verbose > 0:
             norm = f" (normalised {checkpoint['normalized']:.3f})" if "normalized" in checkpoint else ""
             print(f"checkpoint {self.num_timesteps} steps: mean return {returns.mean():.1f} +/- {returns.std():.1f}{norm}")
@@ -172,6 +188,11 @@ class _RecipeWriter:
         )
 
 
+def _write_state(save_dir: Path, state: dict[str, Any]) -> None:
+    with atomic_path(save_dir / _TRAINING_STATE, "the recipe's training state") as tmp:
+        tmp.write_text(json.dumps(state, indent=2))
+
+
 def _resumable_state(save_dir: Path, run_settings: dict[str, Any]) -> dict[str, Any] | None:
     """The training state of an interrupted run with the same settings in ``save_dir``, or ``None`` for a fresh start."""
     state_path = save_dir / _TRAINING_STATE
@@ -192,9 +213,11 @@ def _resumable_state(save_dir: Path, run_settings: dict[str, Any]) -> dict[str, 
         )
     if not state.get("checkpoints"):
         return None
-    last = Path(state["checkpoints"][-1]["path"])
-    buffer = save_dir / "checkpoints" / _REPLAY_BUFFER
-    for needed in (last, buffer):
+    last = state["checkpoints"][-1]
+    needed_files = [Path(last["path"]), Path(last.get("replay_buffer", ""))]
+    if state.get("finished"):
+        needed_files.append(save_dir / "expert.zip")  # used when the budget is not raised
+    for needed in needed_files:
         if not needed.exists():
             raise FileNotFoundError(f"{state_path} names {needed}, which is missing: the run cannot resume from it")
     return state
@@ -214,7 +237,7 @@ def _train_behaviour(
     stop_fraction: float | None = None,
     refs: tuple[float, float] | None = None,
 ) -> tuple[SAC, list[dict[str, Any]]]:
-    sac_kwargs = dict(sac_kwargs or {})
+    sac_kwargs = copy.deepcopy(dict(sac_kwargs or {}))  # SB3 adds keys to policy_kwargs: never the caller's dict
     sac_kwargs["buffer_size"] = max(int(sac_kwargs.get("buffer_size", 0)), train_steps)
     sac_kwargs.setdefault("verbose", 0)
     run_settings = {
@@ -223,15 +246,21 @@ def _train_behaviour(
         "checkpoint_freq": checkpoint_freq,
         "n_eval_episodes": n_eval_episodes,
         "deterministic": deterministic,
-        "sac_kwargs": {key: value for key, value in sac_kwargs.items() if key not in ("buffer_size", "verbose")},
+        "sac_kwargs": _json_safe({key: value for key, value in sac_kwargs.items() if key not in ("buffer_size", "verbose")}),
     }
     state = _resumable_state(save_dir, run_settings)
+    # finished with at least this budget: nothing to train (a larger budget goes on from the last checkpoint)
+    finished = state is not None and bool(state.get("finished")) and state.get("trained_steps", 0) >= train_steps
     if state is None:
         model = SAC("MlpPolicy", make_env(env_id), seed=seed, device="cpu", **sac_kwargs)
         done = 0
     else:
         done = int(state["timesteps"])
-        model = _resume_sac(Path(state["checkpoints"][-1]["path"]), save_dir, env_id, seed, done, sac_kwargs["buffer_size"])
+        last = state["checkpoints"][-1]
+        # a finished run's final policy is its expert.zip (trained past the last checkpoint when the budget is not on
+        # the checkpoint grid); its replay buffer is the last checkpoint's, which holds every medium-replay step
+        policy = save_dir / "expert.zip" if finished else Path(last["path"])
+        model = _resume_sac(policy, Path(last["replay_buffer"]), env_id, seed, done, sac_kwargs["buffer_size"])
         if verbose > 0:
             print(f"resuming the SAC run in {save_dir} from its checkpoint at {done} steps")
     callback = _CheckpointEvaluation(
@@ -247,27 +276,43 @@ def _train_behaviour(
         refs=refs,
         run_settings=run_settings,
     )
-    last = callback.checkpoints[-1] if callback.checkpoints else None
-    stopped = stop_fraction is not None and last is not None and last.get("normalized", -np.inf) >= stop_fraction
-    if done < train_steps and not stopped:
-        model.learn(train_steps - done, callback=callback, progress_bar=progress_bar, reset_num_timesteps=state is None)
-    with atomic_path(save_dir / "expert.zip", "the final SAC policy") as tmp:
-        model.save(tmp)
+    if not finished:
+        model.learn(
+            max(train_steps - done, 0), callback=callback, progress_bar=progress_bar, reset_num_timesteps=state is None
+        )
+        with atomic_path(save_dir / "expert.zip", "the final SAC policy") as tmp:
+            model.save(tmp)
+        final = {**run_settings, "timesteps": done if state else 0, "checkpoints": callback.checkpoints}
+        if callback.checkpoints:
+            final["timesteps"] = callback.checkpoints[-1]["timesteps"]
+        _write_state(save_dir, {**final, "finished": True, "trained_steps": int(model.num_timesteps)})
     return model, callback.checkpoints
 
 
-def _resume_sac(path: Path, save_dir: Path, env_id: str, seed: int, done: int, buffer_size: int) -> SAC:
-    """Load the SAC checkpoint at ``path`` with its replay buffer; the episode the interruption cut is marked truncated."""
+def _resume_sac(path: Path, buffer_path: Path, env_id: str, seed: int, done: int, buffer_size: int) -> SAC:
+    """
+    Load the SAC checkpoint at ``path`` with the replay buffer of step ``done``, grown to ``buffer_size`` rows (a
+    larger budget than the interrupted run's); the episode the interruption cut is marked truncated.
+    """
     model = SAC.load(path, env=make_env(env_id), device="cpu", buffer_size=buffer_size)
-    model.load_replay_buffer(save_dir / "checkpoints" / _REPLAY_BUFFER)
+    model.load_replay_buffer(buffer_path)
     buffer = model.replay_buffer
     assert buffer is not None
-    if buffer.pos != done % buffer.buffer_size:
+    held = buffer.buffer_size if buffer.full and buffer.pos == 0 else buffer.pos  # full: exactly its size, no wrap
+    if held != done or (buffer.full and buffer.pos != 0):
         raise ValueError(
-            f"The replay buffer in {save_dir / 'checkpoints'} holds {buffer.pos} transitions, the checkpoint {done}:"
-            " they are not of one moment; delete the folder to start over"
+            f"The replay buffer {buffer_path} holds {buffer.pos} transitions{' (wrapped)' if buffer.full else ''}, the"
+            f" checkpoint {done}: they are not of one moment; delete {buffer_path.parent.parent} to start over"
         )
-    last = (buffer.pos - 1) % buffer.buffer_size
+    if buffer.buffer_size < buffer_size:
+        # the pickled buffer keeps its own size: grow it, so that the longer run keeps every transition
+        for name in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
+            array = getattr(buffer, name)
+            grown = np.zeros((buffer_size, *array.shape[1:]), dtype=array.dtype)
+            grown[:held] = array[:held]
+            setattr(buffer, name, grown)
+        buffer.buffer_size, buffer.pos, buffer.full = buffer_size, held, False
+    last = (held - 1) % buffer.buffer_size
     if not buffer.dones[last, 0]:
         # The env restarts here: the interrupted episode ends as a time-limit cut (bootstrapped, not a termination).
         buffer.dones[last, 0] = 1.0
@@ -422,7 +467,8 @@ def d4rl_recipe(
 
     mode = "deterministic" if deterministic else "stochastic"
     recipe = (
-        f"SAC (MlpPolicy) trained for {train_steps} steps with seed {seed}, a checkpoint every {checkpoint_freq} steps"
+        f"SAC (MlpPolicy) trained for {int(model.num_timesteps)} steps (budget {train_steps}) with seed {seed}, a"
+        f" checkpoint every {checkpoint_freq} steps"
         f" evaluated with {mode} actions over {n_eval_episodes} episodes; mean returns: random actions"
         f" {random_returns.mean():.1f}, medium checkpoint {medium['mean_return']:.1f}, final policy"
         f" {expert_returns.mean():.1f}. Reference scores {refs[0]:.6g} / {refs[1]:.6g}: {refs_source}."
@@ -450,6 +496,7 @@ def d4rl_recipe(
         "env_id": env_id,
         "seed": seed,
         "train_steps": train_steps,
+        "trained_steps": int(model.num_timesteps),
         "n_steps": n_steps,
         "checkpoint_freq": checkpoint_freq,
         "n_eval_episodes": n_eval_episodes,
