@@ -7,9 +7,13 @@ protocol sizes on synthetic Hopper-shaped data, one torch thread:
 - ``maple`` and ``mi``: ``learn(2000)`` end to end (two iterations: rollouts of 1,000 starts x 50 steps, the real-data
   GRU refresh, 2,000 policy updates, the model update or its probe), gradient steps per second of wall time.
 
-The ratio is taken per round (the two processes run back to back, under the same load) and the median reported.
+The ratio is taken per round: the two checkouts run back to back, in the order baseline, this, then this, baseline in
+the next round (ABBA), so that a load that drifts during a round shows as disagreeing rounds. Every round's ratios
+and load averages are reported beside their median; a round whose two load averages differ by more than 0.5 is
+flagged, as its ratio measures the load as much as the code.
 
     python benchmarks/checkout_ab.py --baseline ../baseline-checkout [--rounds 3]
+    python benchmarks/checkout_ab.py --baseline ../baseline-checkout --report-only   # the table again, from the JSON
 
 writes ``benchmarks/results/checkout_ab.{md,json}`` with the load averages.
 """
@@ -19,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -73,37 +78,51 @@ def measure(checkout: Path) -> dict[str, float]:
     return json.loads(line[len("RESULT ") :])
 
 
+def report(rounds: list[dict[str, dict[str, float]]], baseline: Path) -> str:
+    keys = ("sac", "maple", "mi")
+    labels = {"sac": "SAC update alone", "maple": "MAPLE-mode end to end", "mi": "MoDAP end to end"}
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=baseline, capture_output=True, text=True).stdout
+    head = " | ".join(f"round {i} ({r['baseline']['load']:.2f} / {r['this']['load']:.2f})" for i, r in enumerate(rounds))
+    lines = [
+        f"Updates/s at the `cpu` protocol's sizes, one thread, this checkout against `{baseline.name}` "
+        f"({commit.strip()}); per round: this / baseline, with the load averages (baseline / this).",
+        "",
+        f"| part | {head} | median |",
+        f"| --- | {' | '.join(['---:'] * len(rounds))} | ---: |",
+    ]
+    for key in keys:
+        ratios = [r["this"][key] / r["baseline"][key] for r in rounds]
+        cells = [
+            f"{ratio:.2f}x ({r['this'][key]:.1f} / {r['baseline'][key]:.1f})"
+            + (" (load moved)" if abs(r["this"]["load"] - r["baseline"]["load"]) > 0.5 else "")
+            for ratio, r in zip(ratios, rounds)
+        ]
+        lines.append(f"| {labels[key]} | {' | '.join(cells)} | {statistics.median(ratios):.2f}x |")
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", required=True, help="a checkout of the code to compare with (git worktree add)")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--report-only", action="store_true", help="write the table again from the saved rounds")
     args = parser.parse_args()
     baseline = Path(args.baseline).resolve()
-    rounds = []
-    for index in range(args.rounds):
-        pair = {"baseline": measure(baseline), "this": measure(HERE)}
-        rounds.append(pair)
-        print(f"round {index}: {pair}", flush=True)
-    keys = ("sac", "maple", "mi")
-    median = {key: sorted(r["this"][key] / r["baseline"][key] for r in rounds)[len(rounds) // 2] for key in keys}
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=baseline, capture_output=True, text=True).stdout
-    loads = ", ".join(f"{r[side]['load']:.2f}" for r in rounds for side in ("baseline", "this"))
-    lines = [
-        f"Updates/s at the `cpu` protocol's sizes, one thread, this checkout against `{baseline.name}` "
-        f"({commit.strip()}), {args.rounds} alternated rounds; load averages {loads}.",
-        "",
-        "| part | baseline (median) | this (median) | ratio (median of rounds) |",
-        "| --- | ---: | ---: | ---: |",
-    ]
-    labels = {"sac": "SAC update alone", "maple": "MAPLE-mode end to end", "mi": "MoDAP end to end"}
-    for key in keys:
-        base = sorted(r["baseline"][key] for r in rounds)[len(rounds) // 2]
-        this = sorted(r["this"][key] for r in rounds)[len(rounds) // 2]
-        lines.append(f"| {labels[key]} | {base:.1f} | {this:.1f} | {median[key]:.2f}x |")
+    saved = RESULTS_DIR / "checkout_ab.json"
+    if args.report_only:
+        rounds = json.loads(saved.read_text())["rounds"]
+    else:
+        rounds = []
+        for index in range(args.rounds):
+            order = ("baseline", "this") if index % 2 == 0 else ("this", "baseline")
+            pair = {side: measure(baseline if side == "baseline" else HERE) for side in order}
+            rounds.append(pair)
+            print(f"round {index}: {pair}", flush=True)
+    text = report(rounds, baseline)
     RESULTS_DIR.mkdir(exist_ok=True)
-    (RESULTS_DIR / "checkout_ab.md").write_text("\n".join(lines) + "\n")
-    (RESULTS_DIR / "checkout_ab.json").write_text(json.dumps({"rounds": rounds, "median_ratio": median}, indent=1))
-    print("\n".join(lines))
+    (RESULTS_DIR / "checkout_ab.md").write_text(text)
+    saved.write_text(json.dumps({"rounds": rounds, "baseline": str(baseline)}, indent=1))
+    print(text)
 
 
 if __name__ == "__main__":
