@@ -8,7 +8,7 @@
 2. **Alternatives**, each beside what the update does now, at the update's shapes, timed in this run:
    - the twin critics as one batched network (weights ``[2, in, out]``, ``baddbmm``, as EDAC/REDQ run them) against
      two MLPs, forward and backward;
-   - Adam's fused step against the per-tensor loop (the default before it was made fused);
+   - Adam's fused step against its per-tensor loop (the default);
    - ``torch.compile`` of the critic MLPs (``--compile``: its compilation takes about half a minute).
 
     python benchmarks/update_profile.py [--compile]
@@ -116,7 +116,7 @@ def main() -> None:
     dataset = minari.load_dataset(dataset_id) if dataset_id in minari.list_local_datasets() else synthetic_dataset(20, 500, 0)
     cpu = th.device("cpu")
     models = {}
-    for name, optimizer_kwargs in (("fused Adam (default)", {}), ("per-tensor Adam", {"foreach": False})):
+    for name, optimizer_kwargs in (("per-tensor Adam (default)", {}), ("fused Adam", {"fused": True})):
         kwargs = {**CPU_SIZES, "policy_kwargs": {**CPU_SIZES["policy_kwargs"], "optimizer_kwargs": optimizer_kwargs}}
         model = MoDAP("MlpGruPolicy", "Hopper-v5", dataset=dataset, diversity_regularizer=None, seed=0, device="cpu", **kwargs)
         model.learn(1)
@@ -127,7 +127,7 @@ def main() -> None:
         for name, model in models.items():
             seconds[name].append(per_call(lambda m=model: m.train(1, 128), 50, cpu))
     best = {name: min(values) for name, values in seconds.items()}
-    model = models["fused Adam (default)"]
+    model = models["per-tensor Adam (default)"]
     flops = matmul_flops(lambda: model.train(1, 128), cpu)
     peak = matmul_peak(1, 768, 128, 128, cpu)
     shares = profile_update(model)
@@ -138,11 +138,11 @@ def main() -> None:
     lines = [
         f"One thread, load average {load[0]:.2f}; the `cpu` protocol's sizes (128x128, GRU 64, minibatch 128 x 5 steps).",
         "",
-        f"- Updates/s: {1 / best['fused Adam (default)']:.1f} with fused Adam, {1 / best['per-tensor Adam']:.1f} with the"
-        f" per-tensor loop ({best['per-tensor Adam'] / best['fused Adam (default)']:.2f}x).",
+        f"- Updates/s: {1 / best['per-tensor Adam (default)']:.1f} with Adam's per-tensor step (the default),"
+        f" {1 / best['fused Adam']:.1f} with its fused step ({best['per-tensor Adam (default)'] / best['fused Adam']:.2f}x).",
         f"- Matrix-product FLOPs per update: {flops / 1e9:.3f} G; same-run peak (768x128 @ 128x128): {peak / 1e9:.1f}"
-        f" GFLOP/s; achieved {flops / best['fused Adam (default)'] / 1e9:.1f} GFLOP/s,"
-        f" **{flops / best['fused Adam (default)'] / peak:.0%} of the peak**.",
+        f" GFLOP/s; achieved {flops / best['per-tensor Adam (default)'] / 1e9:.1f} GFLOP/s,"
+        f" **{flops / best['per-tensor Adam (default)'] / peak:.0%} of the peak**.",
         f"- The matrix products alone, at the update's own shapes, run at {matmul_rate / 1e9:.1f} GFLOP/s,"
         f" **{matmul_rate / peak:.0%} of the peak**: the most any removal of the other ops could reach.",
         "",

@@ -38,13 +38,14 @@ def _trained(optimizer_kwargs: dict, learning_rate: float = 3e-4) -> MoDAP:
 
 
 def test_fused_adam_update_matches_the_per_tensor_one():
-    """Adam's fused step (the default) trains the same networks as the per-tensor loop, within float tolerance."""
-    fused, loop = _trained({}), _trained(dict(foreach=False))
+    """Adam's fused step (``optimizer_kwargs=dict(fused=True)``) trains the same networks as the per-tensor loop (the
+    default), within float tolerance."""
+    fused, loop = _trained(dict(fused=True)), _trained({})
     assert fused.actor.optimizer.defaults["fused"] and not loop.actor.optimizer.defaults.get("fused")
     for a, b in zip(fused.policy.parameters(), loop.policy.parameters(), strict=True):
         th.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     # and the comparison can fail: training moved the networks
-    untrained = _trained({}, learning_rate=0.0)
+    untrained = _trained(dict(fused=True), learning_rate=0.0)
     assert any(not th.equal(a, b) for a, b in zip(fused.policy.parameters(), untrained.policy.parameters()))
 
 

@@ -28,7 +28,7 @@ def make_entropy_coefficient(
         if init_value <= 0.0:
             raise ValueError("The initial value of ent_coef must be greater than 0")
         log_ent_coef = th.log(th.ones(1, device=device) * init_value).requires_grad_(True)
-        return target, log_ent_coef, th.optim.Adam([log_ent_coef], lr=learning_rate, fused=True), th.exp(log_ent_coef.detach())
+        return target, log_ent_coef, th.optim.Adam([log_ent_coef], lr=learning_rate), th.exp(log_ent_coef.detach())
     return target, None, None, th.tensor(float(ent_coef), device=device)
 
 

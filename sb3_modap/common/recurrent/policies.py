@@ -210,16 +210,10 @@ class MlpGruPolicy(BasePolicy):
         )
         return RecurrentCritic(self._encoder(), critic).to(self.device)
 
-    def _optimizer_kwargs(self) -> dict[str, Any]:
-        kwargs = dict(self.optimizer_kwargs)
-        # Adam's fused step: one kernel for all parameters instead of a dozen small ops (and a host read) per tensor;
-        # the same state_dict, so zips saved either way load either way
-        if self.optimizer_class in (th.optim.Adam, th.optim.AdamW) and not {"fused", "foreach"} & kwargs.keys():
-            kwargs["fused"] = True
-        return kwargs
-
     def _build(self, lr_schedule: Schedule) -> None:
-        kwargs = self._optimizer_kwargs()
+        # Adam's per-tensor step (torch's CPU default): its fused step measured slower on the CPU at the `cpu`
+        # protocol's sizes (benchmarks/update_profile.py); optimizer_kwargs=dict(fused=True) chooses it
+        kwargs = self.optimizer_kwargs
         self.actor = self.make_actor()
         self.actor.optimizer = self.optimizer_class(self.actor.parameters(), lr=lr_schedule(1), **kwargs)  # type: ignore[call-arg]
         self.critic = self.make_critic()
