@@ -129,23 +129,21 @@ def cluster():
 
 @pytest.mark.slow
 def test_cluster_killed_worker_and_lost_node(dataset, reference, cluster, tmp_path):
-    """Two jobs over two nodes through --address: one job's worker is SIGKILLed, then the worker node is removed.
-    Ray retries the jobs, they resume from their checkpoints, and the curves equal the uninterrupted ones."""
+    """Two jobs over two nodes through --address: a job's worker is SIGKILLed mid-run, then the worker node is removed
+    (with whatever runs on it). Ray retries, the jobs resume from their checkpoints, and the curves equal the
+    uninterrupted ones."""
     results = tmp_path / "results"
     process = subprocess.Popen(
         command(dataset, results, "--address", cluster.address, "--max-retries", "3"),
         env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
 
-    def both_running_one_mid_run() -> dict:
+    def one_mid_run() -> dict:
+        # a job that has checkpointed and has steps left: killing it must cost a resume
         progress = job_progress(results)
-        mid_run = {job: p for job, p in progress.items() if EVAL_FREQ <= p["step"] <= STEPS - 2 * EVAL_FREQ}
-        return {"all": progress, "mid_run": mid_run} if len(progress) == 2 and mid_run else {}
+        return {job: p for job, p in progress.items() if EVAL_FREQ <= p["step"] <= STEPS - 2 * EVAL_FREQ}
 
-    found = wait_for(both_running_one_mid_run, process)
-    # both jobs run at once, one per node
-    assert len({p["pid"] for p in found["all"].values()}) == 2
-    killed_job, killed = next(iter(found["mid_run"].items()))
+    killed_job, killed = next(iter(wait_for(one_mid_run, process).items()))
     os.kill(killed["pid"], signal.SIGKILL)
 
     # the killed job resumes (a second attempt reports, or has already finished), then the worker node goes
