@@ -348,9 +348,36 @@ def test_uncertainty_penalty_lowers_rollout_rewards(dataset):
     assert stats["uncertainty_mean"] > 0
 
 
+def test_penalty_in_units_of_the_data_uncertainty_and_uncertainty_cutoff(dataset, tmp_path):
+    """``uncertainty_normalization="data"`` divides by the dataset's mean uncertainty; the quantile cut-off cuts
+    rollouts; both are logged, saved and read back; a 0.2.0-style model without them rolls out as before."""
+    settings = dict(uncertainty_penalty=1.0, uncertainty_normalization="data", rollout_uncertainty_quantile=0.5)
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **{**TINY, **settings})
+    model.learn(TINY["rollout_freq"])
+    scale, cutoff, data_mean = model._uncertainty_reference()
+    data = model.real_buffer
+    everything = model.dynamics.data_uncertainty(data.observations, data.actions)
+    # the reference is the elites' uncertainty at evenly spaced dataset transitions (every one of this small set)
+    assert len(data.observations) <= 10_000
+    th.testing.assert_close(scale, everything.mean())
+    th.testing.assert_close(cutoff, everything.quantile(0.5))
+    assert data_mean == pytest.approx(float(everything.mean()))
+    logged = model.logger.name_to_value
+    assert logged["rollout/data_uncertainty_mean"] > 0
+    assert 0 < logged["rollout/truncation_rate"] <= 1
+    model.save(tmp_path / "model.zip")
+    loaded = MoDAP.load(tmp_path / "model.zip", dataset=dataset)
+    assert (loaded.uncertainty_normalization, loaded.rollout_uncertainty_quantile) == ("data", 0.5)
+    # a model saved before the settings existed: the class's defaults, no scale, no cut-off
+    del loaded.__dict__["uncertainty_normalization"], loaded.__dict__["rollout_uncertainty_quantile"]
+    assert loaded._uncertainty_reference() == (1.0, None, None)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
+        (dict(uncertainty_normalization="max"), "uncertainty_normalization must be 'data'"),
+        (dict(rollout_uncertainty_quantile=1.5), r"rollout_uncertainty_quantile must be a quantile in \[0, 1\]"),
         (dict(n_models=4, n_init_models=3), "n_models"),
         (dict(diversity_regularizer="entropy"), "diversity_regularizer"),
         (dict(real_ratio=1.5), "real_ratio"),

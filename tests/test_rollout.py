@@ -170,6 +170,48 @@ def test_rollout_uncertainty_penalty() -> None:
     assert stats["uncertainty_mean"] > 0 and "uncertainty_mean" not in plain_stats
 
 
+def test_rollout_penalty_scale_divides_the_uncertainty() -> None:
+    """A penalty of 0.5 over a scale of 2 takes off what a penalty of 0.25 on the raw uncertainty does."""
+    policy, ensemble = make_policy(), random_ensemble()
+    start = make_start(th.randn(32, OBS_DIM))
+    th.manual_seed(0)
+    raw, _ = model_rollout(policy, ensemble, start, 3, never_terminate, uncertainty_penalty=0.25)
+    th.manual_seed(0)
+    scaled, _ = model_rollout(policy, ensemble, start, 3, never_terminate, uncertainty_penalty=0.5, uncertainty_scale=2.0)
+    th.testing.assert_close(scaled.rewards, raw.rewards)
+
+
+def test_rollout_stops_at_the_first_step_above_max_uncertainty() -> None:
+    """Masks fall to 0 at a row's first step whose uncertainty exceeds the cut-off and stay 0; no later segment."""
+    policy, ensemble = make_policy(), random_ensemble()
+    n, k = 64, 4
+    start = make_start(th.randn(n, OBS_DIM))
+    seen = []
+    original = ensemble.penalty_uncertainty
+
+    def spy(logstd: th.Tensor) -> th.Tensor:
+        seen.append(original(logstd))
+        return seen[-1]
+
+    ensemble.penalty_uncertainty = spy  # type: ignore[method-assign]
+    th.manual_seed(0)
+    _, free_stats = model_rollout(policy, ensemble, start, k, never_terminate, max_uncertainty=float("inf"))
+    cutoff = th.stack(seen).median()
+    seen.clear()
+    th.manual_seed(0)
+    segments, stats = model_rollout(policy, ensemble, start, k, never_terminate, max_uncertainty=cutoff, horizon=2 * k)
+    first = segments.masks[:n]
+    expected = (th.stack(seen[:k], 1) <= cutoff).float().cumprod(1)  # the first segment's steps, rows in order
+    assert th.equal(first, expected)
+    assert 0 < first.sum() < first.numel()  # some rows cut, some not
+    assert len(segments.masks) == n + int(first[:, -1].sum())  # only rows alive to the end go on
+    assert free_stats["truncation_rate"] == 0.0 and stats["truncation_rate"] > 0
+    assert stats["alive_at_horizon"] < 1.0
+    # every step cut: all masks 0, finite statistics
+    everything_cut, cut_stats = model_rollout(policy, ensemble, start, k, never_terminate, max_uncertainty=-1.0)
+    assert (everything_cut.masks == 0).all() and np.isfinite(cut_stats["reward_mean"])
+
+
 def test_long_rollout_is_cut_into_chained_segments() -> None:
     """horizon = 3 k: three k-step segments per start, each starting where the last ended, GRU states carried."""
     policy, ensemble = make_policy(), random_ensemble()

@@ -548,6 +548,33 @@ class DynamicsEnsemble(nn.Module):
         # floored: a dimension the models predict exactly (a constant one) must not divide by zero
         return self.holdout_mse_by_dim[self.elite_indices].mean(0).sqrt().clamp_min(1e-3)
 
+    def penalty_uncertainty(self, logstd: th.Tensor) -> th.Tensor:
+        """
+        MOPO's and MAPLE's uncertainty of each row: the largest elite std norm of the next-state prediction, in the
+        data's units.
+
+        :param logstd: ``(n_elites, batch, obs_dim + 1)``, as :meth:`forward_normalized` returns it
+        :return: ``(batch,)``
+        """
+        return (th.exp(logstd[..., : self.obs_dim]) * self.target_std[: self.obs_dim]).norm(dim=-1).max(0).values
+
+    @th.no_grad()
+    def data_uncertainty(self, obs: th.Tensor, actions: th.Tensor, batch_size: int = 4096) -> th.Tensor:
+        """
+        :meth:`penalty_uncertainty` of the elites at given transitions (a dataset's, to scale a penalty or a rollout
+        cut-off by), in batches.
+
+        :param obs: ``(n, obs_dim)``
+        :param actions: ``(n, action_dim)`` in the env's units
+        :param batch_size: rows per ensemble pass
+        :return: ``(n,)``
+        """
+        parts = [
+            self.penalty_uncertainty(self.forward_normalized(obs[i : i + batch_size], actions[i : i + batch_size])[1])
+            for i in range(0, len(obs), batch_size)
+        ]
+        return th.cat(parts) if parts else th.zeros(0, device=obs.device)
+
     @th.no_grad()
     def disagreement(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """

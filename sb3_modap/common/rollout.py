@@ -25,15 +25,18 @@ def model_rollout(
     generator: th.Generator | None = None,
     chunk_size: int | None = None,
     horizon: int | None = None,
+    uncertainty_scale: float | th.Tensor = 1.0,
+    max_uncertainty: float | th.Tensor | None = None,
 ) -> tuple[SegmentSamples, dict[str, float]]:
     """
     Roll the current actor out for ``rollout_length`` steps in the elite models, from all start states at once.
 
     Each start follows one elite drawn uniformly, stepped with :meth:`DynamicsEnsemble.step`: the next state is
     sampled from that elite and the reward is the mean of the elites' mean rewards (minus ``uncertainty_penalty``
-    times the largest elite std norm, MAPLE-style). States are clipped to the data range widened by
-    ``obs_clip_margin`` of its width, rewards to the data range (before the penalty).
-    A segment stops at termination: later steps have mask 0.
+    times the largest elite std norm over ``uncertainty_scale``, MAPLE-style). States are clipped to the data range
+    widened by ``obs_clip_margin`` of its width, rewards to the data range (before the penalty).
+    A segment stops at termination (later steps have mask 0), and a rollout at its first step whose uncertainty
+    exceeds ``max_uncertainty`` (that step and the later ones have mask 0; TATU's truncation).
 
     :param policy: the MoDAP policy (its actor acts, with its GRU carried along)
     :param dynamics: the ensemble
@@ -43,6 +46,10 @@ def model_rollout(
     :param termination_fn: ``(obs, action, next_obs) -> bool``, the action in the env's units
     :param obs_clip_margin: widening of the clipping range, as a fraction of the data range
     :param uncertainty_penalty: MAPLE/MOPO reward penalty coefficient
+    :param uncertainty_scale: the uncertainty the penalty divides by (a dataset's mean uncertainty makes the
+        coefficient a multiple of it, Neubay's normalisation; 1: the raw std norm, MOPO's and MAPLE's)
+    :param max_uncertainty: stop each rollout at its first step whose uncertainty
+        (:meth:`DynamicsEnsemble.penalty_uncertainty`) exceeds this (``None``: never)
     :param generator: torch generator for reproducible sampling
     :param chunk_size: starts rolled out together (``None``: 4096 on CPU, where large activations are slower than
         chunks that stay in cache, all at once on GPU)
@@ -52,7 +59,8 @@ def model_rollout(
         but the policy is trained on the states its own closed loop reaches up to ``horizon`` steps from the data.
         Segments that would start after a termination are dropped
     :return: the segments and statistics (``reward_mean``, ``termination_rate``, ``data_reward_mean``, ``reward_gap``,
-        ``uncertainty_mean``; with a longer ``horizon``, ``alive_at_horizon``: the fraction of starts not terminated)
+        ``uncertainty_mean``; with ``max_uncertainty``, ``truncation_rate``: the fraction of starts whose rollout was
+        cut; with a longer ``horizon``, ``alive_at_horizon``: the fraction of starts neither terminated nor cut)
     """
     horizon = rollout_length if horizon is None else horizon
     if horizon < rollout_length or horizon % rollout_length:
@@ -60,16 +68,18 @@ def model_rollout(
     n = len(start.previous_actions)
     if chunk_size is None:
         chunk_size = 4096 if start.previous_actions.device.type == "cpu" else n
-    chunks, uncertainties, alive_at_horizon = [], [], 0
+    chunks, uncertainties, alive_at_horizon, truncations = [], [], 0, []
     for first in range(0, n, max(chunk_size, 1)):
         part = SegmentSamples(*(field[first : first + chunk_size] for field in start))
         elite: th.Tensor | None = None
         for _ in range(horizon // rollout_length):
-            segments, uncertainty, part, elite = _rollout_chunk(
-                policy, dynamics, part, rollout_length, termination_fn, obs_clip_margin, uncertainty_penalty, generator, elite
-            )
+            segments, uncertainty, truncated, part, elite = _rollout_chunk(
+                policy, dynamics, part, rollout_length, termination_fn, obs_clip_margin, uncertainty_penalty, generator,
+                elite, uncertainty_scale, max_uncertainty,
+            )  # fmt: skip
             chunks.append(segments)
             uncertainties.append(uncertainty)
+            truncations.append(truncated)
             # the next segments start where these ended, from the starts still alive
             alive = segments.masks[:, -1] * (1.0 - segments.terminations[:, -1]) > 0
             part, elite = SegmentSamples(*(field[alive] for field in part)), elite[alive]
@@ -77,7 +87,7 @@ def model_rollout(
                 break
         alive_at_horizon += len(elite) if elite is not None else 0
     segments = SegmentSamples(*(th.cat(fields, dim=0) for fields in zip(*chunks))) if len(chunks) > 1 else chunks[0]
-    valid = segments.masks.sum()
+    valid = segments.masks.sum().clamp_min(1.0)  # every step cut: no division by zero
     stats = {
         "reward_mean": float((segments.rewards * segments.masks).sum() / valid),
         "termination_rate": float(segments.terminations.sum() / valid),
@@ -87,8 +97,10 @@ def model_rollout(
     stats["reward_gap"] = stats["reward_mean"] - stats["data_reward_mean"]
     if horizon > rollout_length:
         stats["alive_at_horizon"] = alive_at_horizon / max(n, 1)
-    if uncertainty_penalty > 0:
+    if uncertainty_penalty > 0 or max_uncertainty is not None:
         stats["uncertainty_mean"] = float(th.cat(uncertainties).mean())
+    if max_uncertainty is not None:
+        stats["truncation_rate"] = float(th.stack(truncations).sum()) / max(n, 1)
     return segments, stats
 
 
@@ -102,11 +114,13 @@ def _rollout_chunk(
     uncertainty_penalty: float,
     generator: th.Generator | None,
     elite_choice: th.Tensor | None = None,
-) -> tuple[SegmentSamples, th.Tensor, SegmentSamples, th.Tensor]:
+    uncertainty_scale: float | th.Tensor = 1.0,
+    max_uncertainty: float | th.Tensor | None = None,
+) -> tuple[SegmentSamples, th.Tensor, th.Tensor, SegmentSamples, th.Tensor]:
     """
     :func:`model_rollout` on one chunk of starts (following ``elite_choice``, drawn uniformly when ``None``): the
-    segments, the per-step uncertainties, the starts of the segments that follow (last state, last action, both GRU
-    states) and the elite of each start.
+    segments, the per-step mean uncertainties, the number of rollouts cut, the starts of the segments that follow
+    (last state, last action, both GRU states) and the elite of each start.
     """
     obs = start.observations[:, 0]
     n, device = len(obs), obs.device
@@ -115,18 +129,22 @@ def _rollout_chunk(
     previous, hidden, critic_hidden = start.previous_actions, start.actor_hidden, start.critic_hidden
     alive = th.ones(n, device=device)
     observations, actions, rewards, terminations, masks = [obs], [], [], [], []
-    uncertainties = []
+    uncertainties, truncated = [], th.zeros((), device=device)
     for _ in range(rollout_length):
         critic_hidden = policy.critic.encoder.step(obs, previous, critic_hidden)  # the state a next segment starts from
         action, hidden = policy.actor.step(obs, previous, hidden)
         env_action = policy.unscale_action_tensor(action)
         step = dynamics.step(obs, env_action, elite_choice, obs_clip_margin, generator)
         reward = step.reward
-        if uncertainty_penalty > 0:
-            # MOPO/MAPLE penalty: the largest elite std norm of the next-state prediction, in the data's units
-            uncertainty = (th.exp(step.logstd[..., :-1]) * dynamics.target_std[:-1]).norm(dim=-1).max(0).values
-            reward = reward - uncertainty_penalty * uncertainty
+        if uncertainty_penalty > 0 or max_uncertainty is not None:
+            uncertainty = dynamics.penalty_uncertainty(step.logstd)
+            reward = reward - (uncertainty_penalty / uncertainty_scale) * uncertainty
             uncertainties.append(uncertainty.mean())
+            if max_uncertainty is not None:
+                # cut before the step the models cannot tell: it and the later ones leave the segment
+                still = alive * (uncertainty <= max_uncertainty).float()
+                truncated = truncated + (alive - still).sum()
+                alive = still
         terminated = termination_fn(obs, env_action, step.next_obs).float() * alive
         observations.append(step.next_obs)
         actions.append(action)
@@ -148,4 +166,5 @@ def _rollout_chunk(
     continuation = start._replace(
         observations=obs.unsqueeze(1), previous_actions=previous, actor_hidden=hidden, critic_hidden=critic_hidden
     )
-    return segments, th.stack(uncertainties) if uncertainties else th.zeros(0, device=device), continuation, elite_choice
+    mean_uncertainties = th.stack(uncertainties) if uncertainties else th.zeros(0, device=device)
+    return segments, mean_uncertainties, truncated, continuation, elite_choice

@@ -21,6 +21,7 @@ _REAL_ARGUMENTS = dict(
 
 
 DIVERSITY_STARTS = ("data", "model")
+UNCERTAINTY_NORMALIZATIONS = (None, "data")
 _NOT_DYNAMICS_KWARGS = {"n_models", "n_init_models", "obs_dim", "action_dim", "device"}
 
 
@@ -42,6 +43,16 @@ def check_arguments(arguments: dict[str, Any]) -> dict[str, Any]:
     if horizon is not None and checked["rollout_horizon"] % checked["rollout_length"]:
         raise ValueError(f"rollout_horizon must be a multiple of rollout_length={checked['rollout_length']}, got {horizon!r}")
     checked["diversity_starts"] = check_diversity_starts(arguments["diversity_starts"])
+    if arguments["uncertainty_normalization"] not in UNCERTAINTY_NORMALIZATIONS:
+        raise ValueError(
+            "uncertainty_normalization must be 'data' (divide by the dataset's mean uncertainty) or None (the raw "
+            f"std norm), got {arguments['uncertainty_normalization']!r}"
+        )
+    quantile = arguments["rollout_uncertainty_quantile"]
+    if quantile is not None and not (isinstance(quantile, (int, float)) and 0.0 <= quantile <= 1.0):
+        raise ValueError(f"rollout_uncertainty_quantile must be a quantile in [0, 1] or None, got {quantile!r}")
+    checked["rollout_uncertainty_quantile"] = None if quantile is None else float(quantile)
+    checked["uncertainty_normalization"] = arguments["uncertainty_normalization"]
     for key in sorted(set(arguments["dynamics_kwargs"] or {}) & _NOT_DYNAMICS_KWARGS):
         raise ValueError(f"Pass {key!r} to MoDAP itself, not in dynamics_kwargs")
     return checked

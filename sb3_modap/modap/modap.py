@@ -93,6 +93,13 @@ class MoDAP(OfflineAlgorithm):
         segments, times the minibatch's mean ``|Q|`` (so that the weight does not depend on the reward scale);
         ``1 / alpha`` is TD3+BC's ``alpha`` (0.4 for its 2.5); 0 (default) for none
     :param uncertainty_penalty: MAPLE/MOPO reward penalty coefficient (0 for MoDAP, 0.25 for MAPLE's D4RL default)
+    :param uncertainty_normalization: ``"data"`` divides the penalty's uncertainty by its mean over the dataset's
+        transitions, measured at each rollout (Neubay's normalisation): ``uncertainty_penalty`` is then the reward
+        taken off at the data's own uncertainty, the same on every env; ``None`` (default): the raw std norm
+        (MOPO's, MAPLE's)
+    :param rollout_uncertainty_quantile: stop each model rollout at its first step whose uncertainty exceeds this
+        quantile of the dataset's (1.0: its maximum; TATU's and Neubay's truncation), measured at each rollout; that
+        step and the later ones leave the segment; ``None`` (default): rollouts run their full horizon
     :param obs_clip_margin: rollout states are clipped to the data range widened by this fraction of its width
     :param dynamics: a pre-trained ``DynamicsEnsemble`` (or the path of one saved with ``DynamicsEnsemble.save``)
         to start from (copied: the caller's ensemble is never changed); its sizes replace ``n_models``,
@@ -115,6 +122,9 @@ class MoDAP(OfflineAlgorithm):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpGruPolicy": MlpGruPolicy}
+    # settings added after 0.2.0: the class attribute is the value of zips saved without them
+    uncertainty_normalization: str | None = None
+    rollout_uncertainty_quantile: float | None = None
     policy: MlpGruPolicy
     actor: RecurrentActor
     critic: RecurrentCritic
@@ -151,6 +161,8 @@ class MoDAP(OfflineAlgorithm):
         dynamics_batch_size: int = 256,
         actor_bc_coef: float = 0.0,
         uncertainty_penalty: float = 0.0,
+        uncertainty_normalization: str | None = None,
+        rollout_uncertainty_quantile: float | None = None,
         obs_clip_margin: float = 0.1,
         dynamics: DynamicsEnsemble | str | None = None,
         dynamics_kwargs: dict[str, Any] | None = None,
@@ -185,6 +197,8 @@ class MoDAP(OfflineAlgorithm):
         self.diversity_starts = args["diversity_starts"]
         self.model_update_steps, self.dynamics_batch_size = args["model_update_steps"], args["dynamics_batch_size"]
         self.uncertainty_penalty = args["uncertainty_penalty"]
+        self.uncertainty_normalization = args["uncertainty_normalization"]
+        self.rollout_uncertainty_quantile = args["rollout_uncertainty_quantile"]
         self.actor_bc_coef = args["actor_bc_coef"]
         self.diversity_probe = bool(diversity_probe)
         self.dynamics_kwargs = dict(dynamics_kwargs or {})
@@ -368,10 +382,14 @@ class MoDAP(OfflineAlgorithm):
             self.model_buffer = SegmentBuffer(capacity, self.rollout_length, *dims, self.device)
         self.policy.set_training_mode(False)
         starts = self.real_buffer.sample(self.rollout_batch_size)
+        scale, cutoff, data_mean = self._uncertainty_reference()
         segments, stats = model_rollout(
             self.policy, self.dynamics, starts, self.rollout_length, self._termination, self.obs_clip_margin,
             self.uncertainty_penalty, horizon=self._segments_per_start * self.rollout_length,
+            uncertainty_scale=scale, max_uncertainty=cutoff,
         )  # fmt: skip
+        if data_mean is not None:
+            stats["data_uncertainty_mean"] = data_mean
         self.model_buffer.add(segments)
         for name, value in stats.items():
             self.logger.record(f"rollout/{name}", value)
@@ -379,6 +397,25 @@ class MoDAP(OfflineAlgorithm):
             self._returns_to_go = self.real_buffer.returns_to_go(self.gamma)
         for name, value in real_value_check(self.critic, self.real_buffer, self._returns_to_go).items():
             self.logger.record(f"train/{name}", value)
+
+    def _data_uncertainty(self) -> th.Tensor:
+        """The elites' penalty uncertainty at (up to) 10,000 of the dataset's transitions, evenly spaced: no draw."""
+        buffer = self.real_buffer
+        n = len(buffer.observations)
+        index = th.linspace(0, n - 1, min(n, 10_000), device=buffer.observations.device).long()
+        return self.dynamics.data_uncertainty(buffer.observations[index], buffer.actions[index])
+
+    def _uncertainty_reference(self) -> tuple[float | th.Tensor, th.Tensor | None, float | None]:
+        """The penalty's divisor (``uncertainty_normalization``), the rollouts' cut-off
+        (``rollout_uncertainty_quantile``) and the dataset's mean uncertainty, from the current elites (``1.0, None,
+        None`` without either setting)."""
+        normalization, quantile = self.uncertainty_normalization, self.rollout_uncertainty_quantile
+        if normalization is None and quantile is None:
+            return 1.0, None, None
+        uncertainty = self._data_uncertainty()
+        mean = uncertainty.mean().clamp_min(1e-8)
+        cutoff = None if quantile is None else th.quantile(uncertainty, quantile)
+        return (mean if normalization == "data" else 1.0), cutoff, float(mean)
 
     def _mle_loss(self, batch: TransitionSamples | None = None) -> th.Tensor:
         """The elites' Gaussian NLL on a minibatch of real transitions (summed over elites)."""
