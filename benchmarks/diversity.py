@@ -9,7 +9,14 @@ policy for ``--steps`` gradient steps; then the models are measured through the 
   the pre-trained ensemble's in-support MSE of that dimension (the same denominator for every method), averaged over
   dimensions, on the transitions of other datasets of the env (``--off-datasets``: uniform-random and medium-replay
   data) and on the states and actions of the trained policy in the real env;
-- ``posterior_accuracy`` and the gradient-norm ratio of ``L_div`` to ``L_MLE`` from the last model update.
+- ``posterior_accuracy`` and the gradient-norm ratio of ``L_div`` to ``L_MLE`` from the last model update;
+- fidelity per elite and per dimension: each elite's own MSE of the next state and the reward on dataset transitions,
+  against the same elite frozen as pre-trained (``none``); the worst elite-dimension ratio and each dimension's mean;
+- standardised disagreement: the variance across elites of the predicted mean next state, each dimension divided by
+  the training data's variance of that dimension, averaged over dimensions (a method-independent denominator), in
+  support and on the ``--off-datasets``.
+
+``--fidelity-coefs 0 1`` runs ``mi`` once per ``fidelity_coef`` (the trust region's weight), to show the frontier.
 
 Datasets are made locally with the recipe (see ``benchmarks/datasets.md``), e.g.::
 
@@ -61,6 +68,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--steps", type=int, default=3000, help="policy gradient steps per method")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--diversity-coef", type=float, default=1.5)
+    parser.add_argument("--fidelity-coefs", type=float, nargs="+", default=[1.0], help="MoDAP's fidelity_coef of each mi run")
     parser.add_argument("--temperature", type=float, default=1.0, help="of the default (epistemic) scoring")
     parser.add_argument("--mi-rollout-length", type=int, default=None, help="k of the MI rollouts (default: --rollout-length)")
     parser.add_argument("--rollout-length", type=int, default=5, help="k of the SAC segments")
@@ -87,9 +95,9 @@ def parse_args() -> argparse.Namespace:
     return parser.parse_args()
 
 
-def subsample(data, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def subsample(data, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     index = rng.choice(data.n_transitions, size=min(n, data.n_transitions), replace=False)
-    return data.observations[index], data.actions[index], data.next_observations[index]
+    return data.observations[index], data.actions[index], data.next_observations[index], data.rewards[index]
 
 
 def policy_visits(model: MoDAP, env: gym.Env, n_episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -113,9 +121,48 @@ def elite_variance(model: MoDAP, obs: np.ndarray, actions: np.ndarray) -> np.nda
     return mean[:, :, :-1].var(axis=0).mean(axis=0)
 
 
-def in_support_mse(model: MoDAP, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+def in_support_mse(model: MoDAP, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, *_: np.ndarray) -> np.ndarray:
+    """The elites' mean prediction's squared error of the next state, per dimension: ``(obs_dim,)``."""
     mean, _ = model.dynamics.predict(obs, actions)
     return ((mean[:, :, :-1] - next_obs[None]) ** 2).mean(axis=(0, 1))
+
+
+def per_elite_mse(model: MoDAP, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, rewards: np.ndarray) -> np.ndarray:
+    """Each elite's own squared error of its mean next state and reward: ``(n_elites, obs_dim + 1)``."""
+    mean, _ = model.dynamics.predict(obs, actions)
+    target = np.concatenate([next_obs, rewards[:, None]], axis=-1)
+    return ((mean - target[None]) ** 2).mean(axis=1)
+
+
+def standardized_disagreement(model: MoDAP, obs: np.ndarray, actions: np.ndarray, data_var: np.ndarray) -> float:
+    """Variance across elites of the mean next state over the data's variance, per dimension, averaged."""
+    return float((elite_variance(model, obs, actions) / np.maximum(data_var, 1e-12)).mean())
+
+
+def fidelity_tables(rows: list[dict], obs_dim: int) -> list[str]:
+    """Markdown: the worst elite-dimension fidelity ratio beside the standardised disagreement's ratio to frozen models,
+    then each dimension's fidelity ratio (the mean over elites)."""
+    places = [key[len("std_disagreement[") : -1] for key in rows[0] if key.startswith("std_disagreement[")]
+    lines = [
+        "",
+        "Fidelity (each elite's in-support MSE against itself as pre-trained, worst elite and dimension; dimension "
+        f"{obs_dim} is the reward) and standardised disagreement (variance across elites over the data's variance, "
+        "with its ratio to the frozen models):",
+        "",
+        "| method | worst fidelity ratio (dim) | " + " | ".join(f"std. disagreement: {p}" for p in places) + " |",
+        "| --- | ---: | " + " | ".join("---:" for _ in places) + " |",
+    ]
+    for row in rows:
+        cells = [f"{row['fidelity_worst_ratio']:.2f} ({row['fidelity_worst_dim']})"]
+        for place in places:
+            value, ratio = row[f"std_disagreement[{place}]"], row[f"std_disagreement_ratio[{place}]"]
+            cells.append(f"{value:.3g} ({ratio:.2f}x)")
+        lines.append(f"| {row['method']} | " + " | ".join(cells) + " |")
+    dims = [str(d) for d in range(obs_dim)] + ["reward"]
+    lines += ["", "Fidelity ratio per dimension (mean over elites):", ""]
+    lines += ["| method | " + " | ".join(dims) + " |", "| --- | " + " | ".join("---:" for _ in dims) + " |"]
+    lines += [f"| {row['method']} | " + " | ".join(f"{r:.2f}" for r in row["fidelity_ratio_by_dim"]) + " |" for row in rows]
+    return lines
 
 
 def main() -> None:
@@ -154,14 +201,24 @@ def main() -> None:
         pretrain.dynamics.save(str(ensemble_path))
     rows = []
     reference: dict[str, np.ndarray] = {}
-    for method in args.methods:
+    runs = [(method, None) for method in args.methods if method != "mi"]
+    runs += [("mi", coef) for coef in args.fidelity_coefs] if "mi" in args.methods else []
+    data_var = load_offline_data(args.dataset).observations.var(axis=0)
+    for method, fidelity_coef in runs:
+        label = method if fidelity_coef is None else f"mi (fidelity {fidelity_coef:g})"
         model = MoDAP(
             "MlpGruPolicy", env, dataset=args.dataset, diversity_regularizer=METHODS[method](args),
             dynamics=str(ensemble_path), seed=args.seed, **settings,
+            **({} if fidelity_coef is None else {"fidelity_coef": fidelity_coef}),
         )  # fmt: skip
         if not reference:
             # the pre-trained ensemble's in-support MSE per dimension: one denominator for every method
             reference["mse"] = in_support_mse(model, *support)
+            # and each pre-trained elite's own error per dimension (the models stay frozen in "none")
+            reference["elite_mse"] = per_elite_mse(model, *support)
+            reference["std_disagreement"] = np.array(
+                [standardized_disagreement(model, *points[:2], data_var) for points in [support, *off.values()]]
+            )
         start = time.time()
         model.learn(args.steps)
         wall = time.time() - start
@@ -169,9 +226,23 @@ def main() -> None:
         # each method's own policy goes elsewhere: the first method's visits are one state set common to all rows
         reference.setdefault("visits", visits)  # type: ignore[arg-type]
         measured = {"policy visits": visits, f"{args.methods[0]}-policy visits": reference["visits"], **off}
+        elite_ratio = per_elite_mse(model, *support) / np.maximum(reference["elite_mse"], 1e-12)
+        std_disagreement = [standardized_disagreement(model, *points[:2], data_var) for points in [support, *off.values()]]
         row = {
-            "method": method,
+            "method": label,
             "in_support_mse": float(in_support_mse(model, *support).mean()),
+            # fidelity: elite i against elite i as pre-trained, every dimension (the reward last)
+            "fidelity_worst_ratio": float(elite_ratio.max()),
+            "fidelity_worst_dim": int(np.unravel_index(elite_ratio.argmax(), elite_ratio.shape)[1]),
+            "fidelity_ratio_by_dim": elite_ratio.mean(axis=0).tolist(),
+            "elite_mse_by_dim": per_elite_mse(model, *support).mean(axis=0).tolist(),
+            **{f"std_disagreement[{name}]": value for name, value in zip(["in support", *off], std_disagreement, strict=True)},
+            **{
+                f"std_disagreement_ratio[{name}]": value / reference_value
+                for name, value, reference_value in zip(
+                    ["in support", *off], std_disagreement, reference["std_disagreement"], strict=True
+                )
+            },
             **{
                 f"disagreement[{name}]": float((elite_variance(model, *points) / reference["mse"]).mean())
                 for name, points in measured.items()
@@ -203,6 +274,7 @@ def main() -> None:
         accuracy, ratio = row["posterior_accuracy"], row["grad_norm_ratio"]
         cells += [f"{accuracy:.3f}" if accuracy is not None else "", f"{ratio:.3f}" if ratio is not None else ""]
         lines.append(f"| {row['method']} | " + " | ".join(cells) + " |")
+    lines += fidelity_tables(rows, obs_dim=env.observation_space.shape[0])
     table = "\n".join(lines) + "\n"
     print(table)
     RESULTS.mkdir(exist_ok=True)

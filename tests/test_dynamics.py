@@ -11,7 +11,7 @@ import torch as th
 from torch import nn
 from torch.nn import functional as F
 
-from helpers import ACT_DIM, OBS_DIM, constant_ensemble, offline_data
+from helpers import ACT_DIM, OBS_DIM, constant_ensemble, offline_data, random_ensemble
 from sb3_modap.common.data import OfflineData
 from sb3_modap.common.dynamics import DynamicsEnsemble, EnsembleLinear
 
@@ -361,3 +361,20 @@ def test_load_corrupt_file_is_clear(fitted, tmp_path) -> None:
     truncated.write_bytes(truncated.read_bytes()[:200])
     with pytest.raises(ValueError, match="not a dynamics ensemble"):
         DynamicsEnsemble.load(str(truncated))
+
+
+@pytest.mark.parametrize("with_reference", [False, True])
+def test_loads_a_state_dict_with_the_reference_as_extra_state(with_reference: bool) -> None:
+    """Builds between 0.2.0 and 0.3.0 saved the fidelity reference as ``_extra_state``: it lands in the buffers."""
+    source = random_ensemble()
+    source.holdout_mse_by_dim.fill_(0.5)
+    state = {k: v for k, v in source.state_dict().items() if not k.startswith("reference")}
+    params = {name: param.detach().clone() + 1.0 for name, param in source.named_parameters()}
+    state["_extra_state"] = {"params": params, "mse_by_dim": th.full((3, OBS_DIM + 1), 0.25)} if with_reference else None
+    loaded = DynamicsEnsemble(OBS_DIM, ACT_DIM, n_init_models=4, n_models=3, net_arch=[16], device="cpu")
+    loaded.load_state_dict(state)
+    assert loaded.has_reference is with_reference
+    for name, param in loaded.named_parameters():
+        assert th.equal(param, dict(source.named_parameters())[name])
+        if with_reference:
+            assert th.equal(loaded.reference.get_buffer("p__" + name.replace(".", "__")), params[name])

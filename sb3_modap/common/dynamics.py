@@ -171,6 +171,13 @@ class DynamicsEnsemble(nn.Module):
         # ensembles saved by 0.1.0 have neither per-dimension holdout errors nor the data's mean reward: unknown (NaN)
         for name in ("holdout_mse_by_dim", "data_reward_mean"):
             state_dict.setdefault(prefix + name, getattr(self, name).clone())
+        # unreleased builds between 0.2.0 and 0.3.0 kept the reference as extra state: into the buffers
+        extra = state_dict.pop(prefix + "_extra_state", None)
+        if extra is not None:
+            for name, value in extra["params"].items():
+                state_dict[f"{prefix}reference.{_reference_name(name)}"] = value
+            state_dict[prefix + "reference.mse_by_dim"] = extra["mse_by_dim"]
+            state_dict[prefix + "reference_set"] = th.tensor(True)
         # and ensembles saved before the fidelity reference have none (reference_set stays False)
         for name, value in [*self.reference.named_buffers(prefix="reference"), ("reference_set", self.reference_set)]:
             state_dict.setdefault(prefix + name, value.clone())
