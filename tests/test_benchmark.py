@@ -11,6 +11,7 @@ from pathlib import Path
 
 import minari
 import numpy as np
+import pandas as pd
 import pytest
 from matplotlib.axes import Axes
 from test_modap import make_pendulum_dataset
@@ -113,8 +114,16 @@ def test_resume_from_checkpoint(dataset, tmp_path, monkeypatch):
     saved_lengths = np.load(os.path.join(jobs[0].checkpoint_dir, "evaluations.npz"))["ep_lengths"]
     np.testing.assert_array_equal(saved_lengths, lengths)
     assert result["model_buffer"] == ("restored" if saves_model_buffer(MoDAP) else "regenerated")
-    # a finished job keeps its model, not its rollouts
-    assert sorted(os.listdir(jobs[0].checkpoint_dir)) == ["evaluations.npz", "model.zip", "state.json"]
+    # a finished job keeps its model and its logs, not its rollouts
+    assert sorted(os.listdir(jobs[0].checkpoint_dir)) == ["evaluations.npz", "logs", "model.zip", "state.json"]
+    # SB3's CSV log, at each iteration's end (50 steps) and evaluation, one folder per attempt: the first one is kept
+    logs = Path(jobs[0].checkpoint_dir, "logs")
+    assert sorted(os.listdir(logs)) == ["from-000000000", "from-000000050"]
+    first, second = (pd.read_csv(logs / name / "progress.csv") for name in sorted(os.listdir(logs)))
+    assert 50 in set(first["train/n_updates"]) and first["train/n_updates"].max() < 100
+    assert 100 in set(second["train/n_updates"]) and second["train/n_updates"].min() > 50
+    assert "eval/mean_reward" in second.columns
+    assert {"train/critic_loss", "rollout/reward_mean", "dynamics/mle_loss"} <= set(second.columns)
 
 
 def test_off_grid_last_evaluation(dataset, tmp_path):

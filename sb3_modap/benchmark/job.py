@@ -20,6 +20,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
@@ -28,6 +29,8 @@ from sb3_modap.benchmark.spec import METHOD_LABELS, EnsembleSpec, JobSpec, canon
 MODEL_FILE, STATE_FILE = "model.zip", "state.json"
 # a job's own progress (step, last score, updates/s), rewritten at each evaluation: what the suite's progress lines read
 JOB_PROGRESS_FILE = "progress.json"
+# SB3 CSV logs of each attempt (logs/from-<first step>/progress.csv)
+LOG_DIR = "logs"
 # the model-rollout buffer of a checkpoint carries the checkpoint's step in its name: a crash between writing it and
 # the model leaves a buffer that no model's step names, so a resumed job never pairs a model with another step's buffer
 BUFFER_PREFIX = "model_buffer-"
@@ -416,9 +419,14 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
     # points written before 0.2.0 have no lengths: 0 marks them unknown
     callback.evaluations_length = [point.setdefault("lengths", [0] * len(point["returns"])) for point in curve]
     if model.num_timesteps < spec.steps:
+        # SB3's CSV log of train/, rollout/ and dynamics/ once per iteration; one folder per attempt, named by its
+        # first step, as SB3's CSV writer truncates an existing file
+        log_dir = os.path.join(spec.checkpoint_dir, LOG_DIR, f"from-{model.num_timesteps:09d}")
+        model.set_logger(configure(log_dir, ["csv"]))
         model.learn(
-            spec.steps - model.num_timesteps, callback=callback, log_interval=None, reset_num_timesteps=resumed_from is None
-        )
+            spec.steps - model.num_timesteps, callback=callback, log_interval=model.iteration_length,
+            reset_num_timesteps=resumed_from is None,
+        )  # fmt: skip
     else:
         callback.init_callback(model)
     if not curve or curve[-1]["step"] != model.num_timesteps:
