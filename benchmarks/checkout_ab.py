@@ -4,6 +4,7 @@ Each round runs, in a fresh process for each checkout in turn (``PYTHONPATH`` se
 protocol sizes on synthetic Hopper-shaped data, one torch thread:
 
 - ``sac``: ``model.train(1, 128)`` after ``learn()`` filled the model buffer (the policy update alone);
+- ``ops``: the top-level aten operations of one SAC update (torch.profiler), a count that no load changes;
 - ``maple`` and ``mi``: ``learn(2000)`` end to end (two iterations: rollouts of 1,000 starts x 50 steps, the real-data
   GRU refresh, 2,000 policy updates, the model update or its probe), gradient steps per second of wall time.
 
@@ -65,6 +66,12 @@ for method, regularizer, penalty in (("maple", None, 0.25), ("mi", "mi", 0.0)):
         for _ in range(3):
             start = time.perf_counter(); model.train(50, 128); best = max(best, 50 / (time.perf_counter() - start))
         out["sac"] = best
+        # the update's top-level aten operations: a count that no load changes
+        from torch.profiler import ProfilerActivity, profile
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            model.train(10, 128)
+        out["ops"] = sum(1 for e in prof.events() if e.name.startswith("aten::")
+                         and (e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::"))) / 10
 minari.delete_dataset(name)
 out["load"] = os.getloadavg()[0]
 print("RESULT " + json.dumps(out))
@@ -98,6 +105,9 @@ def report(rounds: list[dict[str, dict[str, float]]], baseline: Path) -> str:
             for ratio, r in zip(ratios, rounds)
         ]
         lines.append(f"| {labels[key]} | {' | '.join(cells)} | {statistics.median(ratios):.2f}x |")
+    if all("ops" in r["this"] and "ops" in r["baseline"] for r in rounds):
+        this, base = rounds[0]["this"]["ops"], rounds[0]["baseline"]["ops"]
+        lines += ["", f"Top-level aten operations per SAC update (no load changes them): {this:.0f} against {base:.0f}."]
     return "\n".join(lines) + "\n"
 
 
