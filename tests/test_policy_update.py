@@ -90,3 +90,33 @@ def test_actor_bc_term_pulls_the_actor_to_the_data():
     assert _bc_error(models[5.0]) < 0.6 * _bc_error(models[0.0])
     with pytest.raises(ValueError, match="actor_bc_coef"):
         MoDAP("MlpGruPolicy", "Pendulum-v1", actor_bc_coef=-1.0)
+
+
+def test_log_likelihood_of_the_actors_own_samples_is_their_log_prob():
+    model = MoDAP(
+        "MlpGruPolicy", "Pendulum-v1", seed=0, device="cpu", **TINY, policy_kwargs=dict(net_arch=[32], gru_hidden_size=8)
+    )
+    obs, latent = th.randn(4, 6, 3), th.randn(4, 6, 8)
+    with th.no_grad():
+        actions, log_prob = model.actor.action_log_prob(obs, latent)
+        th.testing.assert_close(model.actor.log_likelihood(obs, latent, actions), log_prob, rtol=1e-4, atol=1e-3)
+
+
+def test_bc_warm_start_imitates_on_real_minibatches_then_hands_over():
+    """``bc_warmup_steps``: all-real minibatches and a likelihood-trained actor, closer to the data than plain SAC's
+    after as many steps; afterwards the minibatches mix in model segments again."""
+    models = {}
+    for warmup in (0, 200):
+        models[warmup] = MoDAP(
+            "MlpGruPolicy", "Pendulum-v1", seed=0, device="cpu", diversity_regularizer=None, bc_warmup_steps=warmup,
+            learning_rate=1e-3, **TINY, policy_kwargs=dict(net_arch=[32], gru_hidden_size=8),
+        )  # fmt: skip
+        models[warmup].learn(200)
+    warm = models[200]
+    assert _bc_error(warm) < 0.6 * _bc_error(models[0])
+    # the warm start is over after its 200 updates: model segments again; within it, real segments only
+    assert warm._n_updates == 200 and warm._n_real(16) == round(warm.real_ratio * 16) < 16
+    warm.bc_warmup_steps = 201
+    assert warm._n_real(16) == 16
+    with pytest.raises(ValueError, match="bc_warmup_steps"):
+        MoDAP("MlpGruPolicy", "Pendulum-v1", bc_warmup_steps=-1)

@@ -11,7 +11,7 @@ from sb3_modap.common.checks import as_int, check_numbers
 _INT_ARGUMENTS = dict.fromkeys(
     ("batch_size", "target_update_interval", "n_models", "n_init_models", "rollout_length", "rollout_batch_size",
      "rollout_freq", "model_retain_iterations", "hidden_refresh_freq", "diversity_batch_size", "dynamics_batch_size"), 1,
-) | {"model_update_steps": 0}  # fmt: skip
+) | {"model_update_steps": 0, "bc_warmup_steps": 0}  # fmt: skip
 _REAL_ARGUMENTS = dict(
     tau=(0.0, 1.0, True, False), gamma=(0.0, 1.0, False, True), real_ratio=(0.0, 1.0, False, False),
     diversity_coef=(0.0, math.inf, False, False), fidelity_coef=(0.0, math.inf, False, False),

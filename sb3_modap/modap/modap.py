@@ -92,6 +92,9 @@ class MoDAP(OfflineAlgorithm):
         squared distance of the actor's mean action to the data's action (squashed units) on the minibatch's real
         segments, times the minibatch's mean ``|Q|`` (so that the weight does not depend on the reward scale);
         ``1 / alpha`` is TD3+BC's ``alpha`` (0.4 for its 2.5); 0 (default) for none
+    :param bc_warmup_steps: gradient steps of a behaviour-cloning warm start (CQL's policy warm-up): their
+        minibatches are all real segments and the actor maximises the likelihood of the data's actions (with SAC's
+        entropy term), while the critics and the entropy coefficient train as usual; 0 (default) for none
     :param uncertainty_penalty: MAPLE/MOPO reward penalty coefficient (0 for MoDAP, 0.25 for MAPLE's D4RL default)
     :param uncertainty_normalization: ``"data"`` divides the penalty's uncertainty by its mean over the dataset's
         transitions, measured at each rollout (Neubay's normalisation): ``uncertainty_penalty`` is then the reward
@@ -125,6 +128,7 @@ class MoDAP(OfflineAlgorithm):
     # settings added after 0.2.0: the class attribute is the value of zips saved without them
     uncertainty_normalization: str | None = None
     rollout_uncertainty_quantile: float | None = None
+    bc_warmup_steps: int = 0
     policy: MlpGruPolicy
     actor: RecurrentActor
     critic: RecurrentCritic
@@ -160,6 +164,7 @@ class MoDAP(OfflineAlgorithm):
         model_update_steps: int = 50,
         dynamics_batch_size: int = 256,
         actor_bc_coef: float = 0.0,
+        bc_warmup_steps: int = 0,
         uncertainty_penalty: float = 0.0,
         uncertainty_normalization: str | None = None,
         rollout_uncertainty_quantile: float | None = None,
@@ -200,6 +205,7 @@ class MoDAP(OfflineAlgorithm):
         self.uncertainty_normalization = args["uncertainty_normalization"]
         self.rollout_uncertainty_quantile = args["rollout_uncertainty_quantile"]
         self.actor_bc_coef = args["actor_bc_coef"]
+        self.bc_warmup_steps = args["bc_warmup_steps"]
         self.diversity_probe = bool(diversity_probe)
         self.dynamics_kwargs = dict(dynamics_kwargs or {})
         self.termination_fn = termination_fn
@@ -279,12 +285,13 @@ class MoDAP(OfflineAlgorithm):
     # ------------------------------------------------------------------ training
     def _n_real(self, batch_size: int) -> int:
         """How many of a minibatch's segments :meth:`_sample_batch` draws from the real data (they come first)."""
-        if self.model_buffer is None or len(self.model_buffer) == 0:
+        if self.model_buffer is None or len(self.model_buffer) == 0 or self._n_updates < self.bc_warmup_steps:
             return batch_size
         return round(self.real_ratio * batch_size)
 
     def _sample_batch(self, batch_size: int) -> SegmentSamples:
-        """A SAC minibatch: ``real_ratio`` of real segments, the rest from the model buffer (all real while it is empty)."""
+        """A SAC minibatch: ``real_ratio`` of real segments, the rest from the model buffer (all real while it is empty
+        and during the BC warm start)."""
         real_buffer = self.real_buffer
         n_real = self._n_real(batch_size)
         if n_real == batch_size:
@@ -343,9 +350,15 @@ class MoDAP(OfflineAlgorithm):
             critic_loss.backward()
             self.critic.optimizer.step()
 
-            q_pi = self.critic(obs, critic_latent[:, :-1].detach(), actions_pi).min(dim=0).values
-            actor_loss = masked_mean(ent_coef * log_prob - q_pi, mask)
-            if actor_bc_coef > 0 and n_real > 0:
+            warming_up = self._n_updates < self.bc_warmup_steps
+            if warming_up:
+                # the warm start: every segment is real, the actor imitates the data's actions
+                data_log_prob = self.actor.log_likelihood(obs, actor_latent[:, :-1], batch.actions)
+                actor_loss = masked_mean(ent_coef * log_prob - data_log_prob, mask)
+            else:
+                q_pi = self.critic(obs, critic_latent[:, :-1].detach(), actions_pi).min(dim=0).values
+                actor_loss = masked_mean(ent_coef * log_prob - q_pi, mask)
+            if actor_bc_coef > 0 and n_real > 0 and not warming_up:
                 # TD3+BC in SAC form, on the real segments: the mean action against the data's (both in [-1, 1])
                 real_obs, real_latent = obs[:n_real], actor_latent[:n_real, :-1]
                 real_mean = self.actor.act(

@@ -80,6 +80,20 @@ class RecurrentActor(nn.Module):
         actions, log_prob = self.actor.action_log_prob(th.cat([flat_obs, flat_latent], dim=-1))
         return actions.reshape(*observations.shape[:-1], -1), log_prob.reshape(observations.shape[:-1])
 
+    def log_likelihood(self, observations: th.Tensor, latent: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """
+        Log-probability of given squashed actions (the data's, in ``[-1, 1]``) under the actor's tanh-Gaussian.
+
+        :param observations: ``(*batch, obs_dim)``
+        :param latent: ``(*batch, hidden_size)``, the history encodings
+        :param actions: ``(*batch, action_dim)``
+        :return: ``(*batch,)``
+        """
+        flat = th.cat([observations.reshape(-1, observations.shape[-1]), latent.reshape(-1, latent.shape[-1])], dim=-1)
+        mean_actions, log_std, kwargs = self.actor.get_action_dist_params(flat)
+        distribution = self.actor.action_dist.proba_distribution(mean_actions, log_std, **kwargs)
+        return distribution.log_prob(actions.reshape(-1, actions.shape[-1])).reshape(observations.shape[:-1])
+
     def act(self, observations: th.Tensor, latent: th.Tensor, deterministic: bool = False) -> th.Tensor:
         return self.actor(th.cat([observations, latent], dim=-1), deterministic=deterministic)
 
