@@ -19,7 +19,8 @@ import numpy as np
 import torch as th
 from torch import nn
 
-from sb3_modap.common.data import load_offline_data, make_env_from_dataset, resolve_dataset
+from sb3_modap.common.data import load_offline_data
+from sb3_modap.common.dataset_lookup import make_env_from_dataset, resolve_dataset
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

@@ -2,9 +2,14 @@
 
 import os
 
-from sb3_modap.common.diversity import DiversityRegularizer, MutualInformationRegularizer
-from sb3_modap.common.dynamics import DynamicsEnsemble
-from sb3_modap.modap import MlpGruPolicy, MoDAP
+from sb3_modap.common import moved_paths
+
+# before anything else: the old import paths of moved modules resolve (with a warning) from here on
+moved_paths.install()
+
+from sb3_modap.common.dynamics import DynamicsEnsemble  # noqa: E402
+from sb3_modap.modap import MlpGruPolicy, MoDAP  # noqa: E402
+from sb3_modap.modap.diversity import DiversityRegularizer, MutualInformationRegularizer  # noqa: E402
 
 with open(os.path.join(os.path.dirname(__file__), "version.txt")) as file_handler:
     __version__ = file_handler.read().strip()

@@ -27,10 +27,10 @@ import shutil
 import sys
 from pathlib import Path
 
-from sb3_modap.common.collection import collect_dataset, d4rl_recipe
-from sb3_modap.common.collection.importers import import_d4rl, import_neorl, import_npz, import_replay_buffer
 from sb3_modap.common.d4rl import MEDIUM_FRACTION, RECIPE_DATASETS
 from sb3_modap.common.embedded import EMBEDDED_DATASETS, EMBEDDED_RECIPES
+from sb3_modap.datasets import collect_dataset, d4rl_recipe
+from sb3_modap.datasets.importers import import_d4rl, import_neorl, import_npz, import_replay_buffer
 
 PROG = "python -m sb3_modap.collect"
 # Options of the d4rl recipe that `--recipe embedded` fixes.

@@ -8,8 +8,9 @@ import torch as th
 from gymnasium import spaces
 
 from helpers import ACT_DIM, HIDDEN, OBS_DIM, make_policy
-from sb3_modap.common.buffers import OfflineSegmentBuffer, SegmentBuffer, concat_segments, masked_mean
+from sb3_modap.common.buffers import SegmentBuffer, concat_segments, masked_mean
 from sb3_modap.common.data import OfflineData
+from sb3_modap.common.recurrent.buffers import OfflineSegmentBuffer
 from sb3_modap.common.type_aliases import SegmentSamples
 
 EPISODE_LENGTHS = (3, 5, 1)
@@ -94,7 +95,7 @@ def test_refreshed_hidden_states_equal_a_step_by_step_gru() -> None:
 
 
 def test_refresh_in_chunks_matches_one_pass(monkeypatch: pytest.MonkeyPatch) -> None:
-    import sb3_modap.common.buffers as buffers
+    import sb3_modap.common.recurrent.buffers as buffers
 
     data = episodes_data(lengths=(4, 2, 6, 3))
     policy = make_policy(action_bound=2.0)

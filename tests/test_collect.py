@@ -13,7 +13,14 @@ from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.save_util import load_from_pkl
 
 from sb3_modap.collect import main
-from sb3_modap.common.collection import (
+from sb3_modap.common.embedded import (
+    EMBEDDED_BEHAVIOUR_RETURNS,
+    EMBEDDED_DATASETS,
+    EMBEDDED_RECIPES,
+    embedded_dataset_path,
+    ensure_embedded_dataset,
+)
+from sb3_modap.datasets import (
     D4RL_REFERENCE_SCORES,
     collect_dataset,
     d4rl_recipe,
@@ -22,15 +29,8 @@ from sb3_modap.common.collection import (
     recipe,
     reference_scores,
 )
-from sb3_modap.common.collection.episodes import replay_buffer_episodes
-from sb3_modap.common.collection.recipe import _choose_medium
-from sb3_modap.common.embedded import (
-    EMBEDDED_BEHAVIOUR_RETURNS,
-    EMBEDDED_DATASETS,
-    EMBEDDED_RECIPES,
-    embedded_dataset_path,
-    ensure_embedded_dataset,
-)
+from sb3_modap.datasets.episodes import replay_buffer_episodes
+from sb3_modap.datasets.recipe import _choose_medium
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 

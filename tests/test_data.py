@@ -13,18 +13,10 @@ import pytest
 from gymnasium import spaces
 from minari.data_collector import EpisodeBuffer
 
-from sb3_modap.common import data as data_module
-from sb3_modap.common.data import (
-    DatasetError,
-    DatasetNotFoundError,
-    OfflineData,
-    check_spaces,
-    d4rl_score,
-    default_dataset_id,
-    episodes_to_transitions,
-    load_offline_data,
-    resolve_dataset,
-)
+from sb3_modap.common import dataset_errors
+from sb3_modap.common.data import OfflineData, d4rl_score, episodes_to_transitions, load_offline_data
+from sb3_modap.common.dataset_errors import DatasetError, DatasetNotFoundError
+from sb3_modap.common.dataset_lookup import check_spaces, default_dataset_id, resolve_dataset
 
 # Minari warns about the metadata hand-made datasets leave out (no env spec, no eval env).
 pytestmark = pytest.mark.filterwarnings("ignore:.*(eval_env|env_spec is None).*:UserWarning")
@@ -480,5 +472,5 @@ def test_dict_observation_space() -> None:
 
 
 def test_module_exports_errors() -> None:
-    assert issubclass(data_module.DatasetNotFoundError, data_module.DatasetError)
-    assert issubclass(data_module.DatasetError, ValueError)
+    assert issubclass(dataset_errors.DatasetNotFoundError, dataset_errors.DatasetError)
+    assert issubclass(dataset_errors.DatasetError, ValueError)

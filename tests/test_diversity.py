@@ -10,10 +10,10 @@ import pytest
 import torch as th
 
 from helpers import ACT_DIM, OBS_DIM, constant_ensemble, make_policy, make_start
-from sb3_modap.common.diagnostics import mean_statistics
-from sb3_modap.common.diversity import DiversityRegularizer, MutualInformationRegularizer, make_diversity_regularizer
 from sb3_modap.common.dynamics import DynamicsEnsemble
 from sb3_modap.common.termination import never_terminate
+from sb3_modap.modap.diagnostics import mean_statistics
+from sb3_modap.modap.diversity import DiversityRegularizer, MutualInformationRegularizer, make_diversity_regularizer
 
 K = 3
 

@@ -30,12 +30,13 @@ from helpers import ACT_DIM, OBS_DIM, offline_data
 from sb3_modap import MoDAP, zoo
 from sb3_modap.collect import main as collect_main
 from sb3_modap.common import save_util
-from sb3_modap.common.collection import collect_dataset, recipe
-from sb3_modap.common.collection.writing import resolve_ref_scores
-from sb3_modap.common.data import DatasetError, DatasetNotFoundError, resolve_dataset
+from sb3_modap.common.dataset_errors import DatasetError, DatasetNotFoundError
+from sb3_modap.common.dataset_lookup import resolve_dataset
 from sb3_modap.common.divergence import NonFiniteError, NonFiniteMonitor
 from sb3_modap.common.dynamics import DynamicsEnsemble
 from sb3_modap.common.embedded import EMBEDDED_DATASETS
+from sb3_modap.datasets import collect_dataset, recipe
+from sb3_modap.datasets.writing import resolve_ref_scores
 
 PENDULUM_DATASET = EMBEDDED_DATASETS["Pendulum-v1"]
 
@@ -280,7 +281,7 @@ def test_read_only_store_with_the_embedded_default(tmp_path, monkeypatch):
 # ---------------------------------------------------------------------------------------------------- loading
 _REGULARIZER_MODULE = """
 import torch as th
-from sb3_modap.common.diversity import DiversityRegularizer
+from sb3_modap.modap.diversity import DiversityRegularizer
 
 
 class ZeroRegularizer(DiversityRegularizer):

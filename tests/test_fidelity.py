@@ -9,7 +9,7 @@ import torch as th
 from minari.data_collector import EpisodeBuffer
 
 from sb3_modap import MoDAP
-from sb3_modap.common.diagnostics import fidelity_summary
+from sb3_modap.modap.diagnostics import fidelity_summary
 
 PRECISE_NOISE, NOISY_NOISE = 1e-3, 0.3
 

@@ -13,7 +13,9 @@ from test_zoo import TINY, run_module
 
 from sb3_modap import MoDAP
 from sb3_modap.collect import main
-from sb3_modap.common.collection.importers import (
+from sb3_modap.common.d4rl import D4RL_REFERENCE_SCORES
+from sb3_modap.common.dataset_errors import DatasetError
+from sb3_modap.datasets.importers import (
     episodes_from_transitions,
     import_arrays,
     import_d4rl,
@@ -21,8 +23,6 @@ from sb3_modap.common.collection.importers import (
     import_npz,
     import_replay_buffer,
 )
-from sb3_modap.common.d4rl import D4RL_REFERENCE_SCORES
-from sb3_modap.common.data import DatasetError
 
 
 def new_id(name: str) -> str:

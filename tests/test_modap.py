@@ -20,7 +20,7 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_modap import DiversityRegularizer, MlpGruPolicy, MoDAP
-from sb3_modap.common.data import DatasetError
+from sb3_modap.common.dataset_errors import DatasetError
 from sb3_modap.common.embedded import EMBEDDED_BEHAVIOUR_RETURNS, EMBEDDED_DATASETS
 from sb3_modap.common.rollout import model_rollout
 
@@ -160,6 +160,34 @@ def test_env_and_dataset_defaults(dataset):
     assert model.dataset_id == EMBEDDED_DATASETS["Pendulum-v1"]
     with pytest.raises(DatasetError, match="dataset="):
         MoDAP("MlpGruPolicy", "MountainCarContinuous-v0", **TINY)
+
+
+@pytest.mark.parametrize(
+    "env, dataset_id", [("Pendulum-v1", None), ("Pendulum-v1", EMBEDDED_DATASETS["Pendulum-v1"]), (None, "embedded")]
+)
+def test_one_dataset_resolution_per_construction(monkeypatch, env, dataset_id):
+    """``MoDAP(...)`` resolves its dataset once, wherever the modules looked ``resolve_dataset`` up from."""
+    import sys
+
+    from sb3_modap.common import dataset_lookup
+
+    calls = []
+    original = dataset_lookup.resolve_dataset
+
+    def counted(*args, **kwargs):
+        calls.append(args[0])
+        return original(*args, **kwargs)
+
+    for module in list(sys.modules.values()):
+        if getattr(module, "__name__", "").startswith("sb3_modap") and vars(module).get("resolve_dataset") is original:
+            monkeypatch.setattr(module, "resolve_dataset", counted)
+    dataset = EMBEDDED_DATASETS["Pendulum-v1"] if dataset_id == "embedded" else dataset_id
+    model = MoDAP("MlpGruPolicy", env, dataset=dataset, **TINY)
+    assert calls == [EMBEDDED_DATASETS["Pendulum-v1"]] and model.offline_data is not None
+    # a model loaded without its data resolves the saved id once, at the first use
+    calls.clear()
+    model.set_dataset(EMBEDDED_DATASETS["Pendulum-v1"])
+    assert len(calls) == 1
 
 
 def test_logged_values(dataset, tmp_path):
@@ -558,7 +586,7 @@ if __name__ == "__main__":  # pragma: no cover
 
 
 def test_termination_rule_follows_env_kwargs():
-    from sb3_modap.common.collection import collect_dataset
+    from sb3_modap.datasets import collect_dataset
 
     hopper = collect_dataset("Hopper-v5", "random", 300, f"test/hopper/random{uuid.uuid4().hex[:6]}-v0")
     fallen = th.zeros(1, 11)  # torso height 0: unhealthy

@@ -23,7 +23,7 @@ from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
 
 from sb3_modap import MoDAP
 from sb3_modap.common.d4rl import MUJOCO_DATASET_NAMES, mujoco_dataset_id
-from sb3_modap.common.data import default_dataset_id
+from sb3_modap.common.dataset_lookup import default_dataset_id
 from sb3_modap.common.embedded import EMBEDDED_DATASETS
 from sb3_modap.common.termination import get_termination_fn
 from sb3_modap.zoo import (

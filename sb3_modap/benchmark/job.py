@@ -289,7 +289,8 @@ def job_status(spec: JobSpec) -> tuple[str, dict[str, Any] | None]:
 
 def _dataset_on_this_node(dataset_id: str) -> Any:
     """The job's dataset, or an error that names this node and where it looked."""
-    from sb3_modap.common.data import DatasetError, resolve_dataset
+    from sb3_modap.common.dataset_errors import DatasetError
+    from sb3_modap.common.dataset_lookup import resolve_dataset
 
     try:
         return resolve_dataset(dataset_id)
@@ -304,7 +305,7 @@ def _dataset_on_this_node(dataset_id: str) -> Any:
 def _load_checkpoint(path: str, spec: JobSpec, env: gym.Env, dataset: Any) -> Any:
     """The job's checkpoint; one that cannot be read is an error naming it, never a shorter run."""
     from sb3_modap import MoDAP
-    from sb3_modap.common.data import DatasetError
+    from sb3_modap.common.dataset_errors import DatasetError
 
     try:
         return MoDAP.load(path, env=env, dataset=dataset, device=spec.device)
@@ -330,7 +331,7 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
     :return: the result: the normalised-score curve, the final score, timings, settings and provenance
     """
     from sb3_modap import MoDAP
-    from sb3_modap.common.data import make_env_from_dataset
+    from sb3_modap.common.dataset_lookup import make_env_from_dataset
 
     started = time.time()
     _set_threads()

@@ -44,7 +44,8 @@ def dataset_scores(dataset_ids: list[str]) -> dict[str, float]:
     :return: the score of each dataset found on this machine with reference scores (others are left out: a
         cluster's results can be reported where its data are not)
     """
-    from sb3_modap.common.data import DatasetError, load_offline_data
+    from sb3_modap.common.data import load_offline_data
+    from sb3_modap.common.dataset_errors import DatasetError
 
     scores = {}
     for dataset_id in dict.fromkeys(dataset_ids):

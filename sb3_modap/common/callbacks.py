@@ -16,8 +16,9 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, EvalCallback
 
-from sb3_modap.common.buffers import OfflineSegmentBuffer, masked_mean
+from sb3_modap.common.buffers import masked_mean
 from sb3_modap.common.data import OfflineData, load_offline_data
+from sb3_modap.common.recurrent.buffers import OfflineSegmentBuffer
 from sb3_modap.common.rollout import model_rollout
 from sb3_modap.common.termination import get_termination_fn
 from sb3_modap.common.type_aliases import SegmentSamples

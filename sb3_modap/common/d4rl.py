@@ -1,6 +1,6 @@
 """
 D4RL's tables in one place: its reference scores, the names of Minari's MuJoCo datasets (D4RL's successors) and the
-datasets of the D4RL recipe (:func:`sb3_modap.common.collection.d4rl_recipe`).
+datasets of the D4RL recipe (:func:`sb3_modap.datasets.d4rl_recipe`).
 """
 
 from __future__ import annotations

@@ -17,7 +17,8 @@ from torch import nn
 from torch.nn import functional as F
 from tqdm.auto import tqdm
 
-from sb3_modap.common.data import DatasetError, OfflineData
+from sb3_modap.common.data import OfflineData
+from sb3_modap.common.dataset_errors import DatasetError
 from sb3_modap.common.divergence import NonFiniteError, non_finite_tensors
 from sb3_modap.common.save_util import atomic_path, writable_error
 

@@ -10,6 +10,8 @@ from typing import Any
 
 from minari.storage.datasets_root_dir import get_dataset_path
 
+from sb3_modap.common.dataset_errors import DatasetError
+
 __all__ = [
     "EMBEDDED_BEHAVIOUR_RETURNS",
     "EMBEDDED_DATASETS",
@@ -27,7 +29,7 @@ EMBEDDED_BEHAVIOUR_RETURNS: dict[str, tuple[float, float]] = {
     "sb3-modap/pendulum/medium-v0": (-1180.6949123866393, -752.0454367340099),
 }
 
-#: Keyword arguments of :func:`sb3_modap.common.collection.d4rl_recipe` that made each embedded dataset
+#: Keyword arguments of :func:`sb3_modap.datasets.d4rl_recipe` that made each embedded dataset
 #: (``python -m sb3_modap.collect --recipe embedded`` runs them).
 EMBEDDED_RECIPES: dict[str, dict[str, Any]] = {
     "sb3-modap/pendulum/medium-v0": dict(
@@ -100,8 +102,6 @@ def ensure_embedded_dataset(dataset_id: str) -> bool:
 
 
 def _not_installable(dataset_id: str, source: Path, exc: OSError) -> Exception:
-    from sb3_modap.common.data import DatasetError
-
     store = os.environ.get("MINARI_DATASETS_PATH", os.path.join("~", ".minari", "datasets"))
     return DatasetError(
         f"Could not install the embedded dataset {dataset_id!r} into the Minari store {store} "

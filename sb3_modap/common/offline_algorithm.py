@@ -2,24 +2,17 @@
 
 from __future__ import annotations
 
-import base64
 import io
-import json
 import operator
 import pathlib
-import pickletools
-import random
 import time
 import warnings
-import zipfile
 from collections import deque
 from collections.abc import Callable, Iterator
 from typing import Any, TypeVar
 
-import cloudpickle
 import gymnasium as gym
 import minari
-import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common import utils
@@ -31,18 +24,21 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_modap.common.checks import as_int
-from sb3_modap.common.data import (
-    DatasetError,
-    OfflineData,
-    d4rl_score,
-    default_dataset_id,
-    load_offline_data,
-    make_env_from_dataset,
-    resolve_dataset,
-)
+from sb3_modap.common.data import OfflineData, d4rl_score, load_offline_data
+from sb3_modap.common.dataset_errors import DatasetError
+from sb3_modap.common.dataset_lookup import default_dataset_id, make_env_from_dataset, resolve_dataset
 from sb3_modap.common.divergence import NonFiniteError, NonFiniteMonitor, non_finite_tensors
 from sb3_modap.common.env_ids import env_id_of, env_spec_of
-from sb3_modap.common.save_util import atomic_path
+from sb3_modap.common.moved_paths import quiet_moved_paths
+from sb3_modap.common.save_util import (
+    atomic_path,
+    check_saved_zip,
+    existing_zip,
+    get_rng_state,
+    load_buffer_state,
+    save_buffer_state,
+    set_rng_state,
+)
 
 SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
 
@@ -124,22 +120,6 @@ def _warn_if_no_cuda(device: th.device | str) -> None:
     asked = device.type if isinstance(device, th.device) else str(device).split(":")[0]
     if asked == "cuda" and not th.cuda.is_available():
         warnings.warn(f"device={str(device)!r} was requested but no CUDA GPU is available: running on the CPU.")
-
-
-def _pickled_globals(payload: bytes) -> list[str]:
-    """The ``module.name`` globals a pickle refers to, in order (to name a class that cannot be imported)."""
-    found, strings = [], []
-    try:
-        for opcode, arg, _ in pickletools.genops(payload):
-            if opcode.name in ("SHORT_BINUNICODE", "BINUNICODE", "UNICODE", "BINUNICODE8"):
-                strings.append(str(arg))
-            elif opcode.name == "STACK_GLOBAL" and len(strings) >= 2:
-                found.append(f"{strings[-2]}.{strings[-1]}")
-            elif opcode.name == "GLOBAL":
-                found.append(str(arg).replace(" ", "."))
-    except Exception:  # a damaged pickle only means no names
-        pass
-    return [name for name in found if not name.startswith(("copyreg.", "builtins.", "cloudpickle.", "_codecs."))]
 
 
 class OfflineAlgorithm(OffPolicyAlgorithm):
@@ -248,9 +228,10 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
 
         :param dataset: a Minari dataset id or ``minari.MinariDataset``
         """
-        minari_dataset = resolve_dataset(dataset, env_id=self.env_id)
+        if not isinstance(dataset, minari.MinariDataset):  # the constructor passes the dataset it resolved
+            dataset = resolve_dataset(dataset, env_id=self.env_id)
         assert self.observation_space is not None and self.action_space is not None
-        self.offline_data = load_offline_data(minari_dataset, self.observation_space, self.action_space)
+        self.offline_data = load_offline_data(dataset, self.observation_space, self.action_space)
         data_env_id = self.offline_data.metadata.get("env_id")
         if data_env_id is not None and self.env_id is not None and data_env_id != self.env_id:
             warnings.warn(
@@ -418,7 +399,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         else:
             total_timesteps += self.num_timesteps
             # a continued run after load(): the random streams go on from where save() left them
-            _set_rng_state(getattr(self, "_rng_state", None))
+            set_rng_state(getattr(self, "_rng_state", None))
         self._rng_state = None
         self._total_timesteps = total_timesteps
         self._num_timesteps_at_start = self.num_timesteps
@@ -482,7 +463,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             raise NonFiniteError(f"Refusing to save a model that diverged: {exc}") from None
         # a loaded model that has not trained yet saves the streams it will resume from, and keeps them pending
         pending = getattr(self, "_rng_state", None)
-        self._rng_state = pending if pending is not None else _get_rng_state()
+        self._rng_state = pending if pending is not None else get_rng_state()
         try:
             if isinstance(path, io.BufferedIOBase):
                 super().save(path, exclude, include)
@@ -519,24 +500,26 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         :return: the model
         """
         dataset = kwargs.pop("dataset", None)
-        if isinstance(path, str | pathlib.Path):
-            path = _existing_zip(path)
-            cls._check_saved_zip(path, custom_objects)
-        _check_device(device)
-        try:
-            model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
-        except (OSError, MemoryError, th.cuda.OutOfMemoryError):
-            raise  # the machine's failure (missing file, full disk, out of memory), not the zip's
-        except Exception as exc:
-            if isinstance(exc, ValueError) and "spaces do not match" in str(exc):
+        # zips of earlier versions pickled classes under their old module paths (moved_paths): no warning for those
+        with quiet_moved_paths():
+            if isinstance(path, str | pathlib.Path):
+                path = existing_zip(path)
+                check_saved_zip(path, cls.__name__, custom_objects)
+            _check_device(device)
+            try:
+                model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+            except (OSError, MemoryError, th.cuda.OutOfMemoryError):
+                raise  # the machine's failure (missing file, full disk, out of memory), not the zip's
+            except Exception as exc:
+                if isinstance(exc, ValueError) and "spaces do not match" in str(exc):
+                    raise ValueError(
+                        f"The env given to {cls.__name__}.load() does not fit the model saved in {str(path)!r}: {exc}. "
+                        "Pass the env the model was trained on (or none: prediction works without it)."
+                    ) from exc
                 raise ValueError(
-                    f"The env given to {cls.__name__}.load() does not fit the model saved in {str(path)!r}: {exc}. "
-                    "Pass the env the model was trained on (or none: prediction works without it)."
+                    f"Could not load a {cls.__name__} model from {str(path)!r}: {exc}. "
+                    f"Is it a zip written by {cls.__name__}.save()?"
                 ) from exc
-            raise ValueError(
-                f"Could not load a {cls.__name__} model from {str(path)!r}: {exc}. "
-                f"Is it a zip written by {cls.__name__}.save()?"
-            ) from exc
         if isinstance(dataset, minari.MinariDataset):
             model.set_dataset(dataset)
         elif dataset is not None:
@@ -544,50 +527,6 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             model.dataset_id, model.offline_data = dataset, None
             model._on_dataset_change()
         return model
-
-    @classmethod
-    def _check_saved_zip(cls, path: pathlib.Path, custom_objects: dict[str, Any] | None) -> None:
-        """
-        Refuse, with the real cause, a zip that SB3's ``load`` would fail on with a misleading message: not a zip, an
-        incomplete one, another algorithm's model, or an object whose class cannot be imported here.
-
-        :param path: the zip file
-        :param custom_objects: the objects replacing saved ones (not checked)
-        """
-        if not zipfile.is_zipfile(path):
-            raise ValueError(f"{str(path)!r} is not a zip file: it is not a model written by {cls.__name__}.save().")
-        with zipfile.ZipFile(path) as archive:
-            names = archive.namelist()
-            if "data" not in names:
-                raise ValueError(f"{str(path)!r} is a zip without the 'data' entry of SB3 models: not a saved model.")
-            data = json.loads(archive.read("data"))
-        if "dataset_id" not in data:  # every OfflineAlgorithm saves it
-            raise ValueError(
-                f"{str(path)!r} holds {_saved_algorithm(data)}, not a {cls.__name__} model: load it with that class."
-            )
-        if "policy.pth" not in names:
-            raise ValueError(
-                f"{str(path)!r} has no policy.pth (its entries: {', '.join(names)}): the zip is incomplete (an interrupted "
-                "copy?). Use another copy or checkpoint."
-            )
-        replaced = set(custom_objects or {})
-        for key, item in data.items():
-            # lr_schedule is rebuilt from learning_rate; every other object changes the model when it is lost
-            if key in replaced or key == "lr_schedule" or not isinstance(item, dict) or ":serialized:" not in item:
-                continue
-            payload = base64.b64decode(item[":serialized:"].encode())
-            try:
-                cloudpickle.loads(payload)
-            except (ImportError, AttributeError) as exc:
-                classes = _pickled_globals(payload)
-                what = f"an instance of {classes[0]}" if classes else "an object"
-                raise ValueError(
-                    f"Cannot load {str(path)!r}: its saved {key!r} is {what}, which cannot be imported here "
-                    f"({type(exc).__name__}: {exc}). Make its module importable, or replace it: "
-                    f"{cls.__name__}.load(path, custom_objects={{{key!r}: ...}})."
-                ) from exc
-            except Exception:  # SB3 warns about these and keeps the default
-                continue
 
     # ------------------------------------------------------------------ the buffer a resumed run needs
     def _resume_buffer(self) -> Any:
@@ -623,14 +562,9 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         state = self._replay_buffer_state()
         if state is None:
             raise ValueError(f"{type(self).__name__} has no buffered data to save yet: call learn() first.")
-        state = {"format": f"{type(self).__name__} replay buffer", "num_timesteps": self.num_timesteps, **state}
-        if isinstance(path, io.BufferedIOBase):
-            th.save(state, path)  # type: ignore[arg-type]
-            return
-        target = pathlib.Path(path)
-        target = target if target.suffix else target.with_name(target.name + ".pkl")
-        with atomic_path(target, "the replay buffer") as tmp:
-            th.save(state, tmp)
+        save_buffer_state(
+            {"format": f"{type(self).__name__} replay buffer", "num_timesteps": self.num_timesteps, **state}, path
+        )
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
         """
@@ -639,23 +573,8 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         :param path: the file
         :param truncate_last_traj: unused (SB3's argument for online episodes)
         """
-        source: Any = path
-        if isinstance(path, str | pathlib.Path):
-            source = pathlib.Path(path)
-            if not source.exists() and not source.suffix and source.with_name(source.name + ".pkl").exists():
-                source = source.with_name(source.name + ".pkl")
-            if not source.exists():
-                raise FileNotFoundError(f"No replay buffer at {str(path)!r}")
-        try:
-            state = th.load(source, map_location="cpu", weights_only=True)
-        except Exception as exc:
-            raise ValueError(
-                f"{str(path)!r} is not a buffer written by {type(self).__name__}.save_replay_buffer(): {exc}"
-            ) from exc
-        expected = f"{type(self).__name__} replay buffer"
-        if not isinstance(state, dict) or state.get("format") != expected:
-            found = state.get("format") if isinstance(state, dict) else type(state).__name__
-            raise ValueError(f"{str(path)!r} is not a {expected} (found {found!r}).")
+        name = type(self).__name__
+        state = load_buffer_state(path, f"{name} replay buffer", f"{name}.save_replay_buffer()")
         self._set_replay_buffer_state(state)
         saved_at = state.get("num_timesteps")  # absent in buffers saved before 0.2.0
         if saved_at is not None and saved_at != self.num_timesteps:
@@ -671,43 +590,3 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "offline_data", "_non_finite", "_device_records"]
-
-
-def _get_rng_state() -> dict[str, Any]:
-    """The global random generators' states (Python, numpy, torch and CUDA), as ``set_random_seed`` seeds them."""
-    state: dict[str, Any] = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": th.get_rng_state()}
-    if th.cuda.is_available() and th.cuda.is_initialized():
-        state["cuda"] = th.cuda.get_rng_state_all()
-    return state
-
-
-def _set_rng_state(state: dict[str, Any] | None) -> None:
-    if not state:
-        return
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
-    th.set_rng_state(state["torch"])
-    if "cuda" in state and th.cuda.is_available() and len(state["cuda"]) == th.cuda.device_count():
-        th.cuda.set_rng_state_all(state["cuda"])
-
-
-def _existing_zip(path: str | pathlib.Path) -> pathlib.Path:
-    """The saved model's path: ``path``, else ``path.zip`` (SB3's rule), else ``FileNotFoundError`` naming ``path``."""
-    given = pathlib.Path(path)
-    if given.is_file():
-        return given
-    with_suffix = given.with_name(given.name + ".zip")
-    if not given.suffix and with_suffix.is_file():
-        return with_suffix
-    tried = f" (nor {with_suffix})" if not given.suffix else ""
-    raise FileNotFoundError(f"No saved model at {str(given)!r}{tried}")
-
-
-def _saved_algorithm(data: dict[str, Any]) -> str:
-    """A phrase naming the algorithm that most likely wrote a zip's ``data``: ``"a SAC model (policy SACPolicy)"``."""
-    from sb3_modap.common.collection.sb3_models import _algorithm_classes, _rank_algorithms, _saved_policy_class
-
-    policy_class = _saved_policy_class(data)
-    policy = f" (policy {policy_class.__name__})" if isinstance(policy_class, type) else ""
-    ranked = _rank_algorithms(_algorithm_classes(), data)
-    return f"a {ranked[0].__name__} model{policy}" if ranked else f"another algorithm's model{policy}"

@@ -13,23 +13,24 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update
 
-from sb3_modap.common.buffers import OfflineSegmentBuffer, SegmentBuffer, concat_segments, masked_mean
-from sb3_modap.common.diagnostics import (
+from sb3_modap.common.buffers import SegmentBuffer, concat_segments, masked_mean
+from sb3_modap.common.dynamics import DynamicsEnsemble
+from sb3_modap.common.offline_algorithm import OfflineAlgorithm
+from sb3_modap.common.recurrent.buffers import OfflineSegmentBuffer
+from sb3_modap.common.rollout import model_rollout
+from sb3_modap.common.termination import TerminationFn, get_termination_fn
+from sb3_modap.common.type_aliases import SegmentSamples, TransitionSamples
+from sb3_modap.modap.arguments import check_arguments, check_diversity_starts
+from sb3_modap.modap.diagnostics import (
     fidelity_summary,
     mean_statistics,
     real_value_check,
     rollout_disagreement,
     standardized_disagreement,
 )
-from sb3_modap.common.diversity import DiversityRegularizer, MutualInformationRegularizer, make_diversity_regularizer
-from sb3_modap.common.dynamics import DynamicsEnsemble
-from sb3_modap.common.offline_algorithm import OfflineAlgorithm
-from sb3_modap.common.rollout import model_rollout
-from sb3_modap.common.sac import entropy_coefficient_step, make_entropy_coefficient
-from sb3_modap.common.termination import TerminationFn, get_termination_fn
-from sb3_modap.common.type_aliases import SegmentSamples, TransitionSamples
-from sb3_modap.modap.arguments import check_arguments, check_diversity_starts
+from sb3_modap.modap.diversity import DiversityRegularizer, MutualInformationRegularizer, make_diversity_regularizer
 from sb3_modap.modap.policies import MlpGruPolicy, RecurrentActor, RecurrentCritic
+from sb3_modap.modap.sac import entropy_coefficient_step, make_entropy_coefficient
 
 
 class MoDAP(OfflineAlgorithm):

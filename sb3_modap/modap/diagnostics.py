@@ -7,8 +7,8 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from sb3_modap.common.buffers import OfflineSegmentBuffer
 from sb3_modap.common.dynamics import DynamicsEnsemble
+from sb3_modap.common.recurrent.buffers import OfflineSegmentBuffer
 from sb3_modap.common.recurrent.policies import MlpGruPolicy, RecurrentCritic
 from sb3_modap.common.type_aliases import SegmentSamples
 

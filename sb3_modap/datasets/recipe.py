@@ -21,11 +21,11 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.save_util import save_to_pkl
 from stable_baselines3.common.utils import set_random_seed
 
-from sb3_modap.common.collection.episodes import evaluate_returns, make_env, replay_buffer_episodes, run_episodes
-from sb3_modap.common.collection.writing import check_dataset_id, resolve_ref_scores, write_dataset
 from sb3_modap.common.d4rl import MEDIUM_FRACTION, RECIPE_DATASETS
 from sb3_modap.common.env_ids import env_id_of
 from sb3_modap.common.save_util import atomic_path
+from sb3_modap.datasets.episodes import evaluate_returns, make_env, replay_buffer_episodes, run_episodes
+from sb3_modap.datasets.writing import check_dataset_id, resolve_ref_scores, write_dataset
 
 __all__ = ["d4rl_recipe"]
 

@@ -232,5 +232,5 @@ def make_diversity_regularizer(
         return None
     raise ValueError(
         f"Unknown diversity_regularizer {regularizer!r}: use 'mi' (MoDAP), 'mi_literal', None (MAPLE-style) "
-        "or an instance of sb3_modap.common.diversity.DiversityRegularizer."
+        "or an instance of sb3_modap.modap.diversity.DiversityRegularizer."
     )

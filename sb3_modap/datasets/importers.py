@@ -4,7 +4,7 @@ numpy arrays and SB3 replay buffers.
 
 Every importer reads flat transitions, checks them (keys, lengths, finite values, the env's spaces), cuts them into
 episodes at terminals, timeouts and gaps between consecutive transitions, and writes a Minari dataset with
-:func:`~sb3_modap.common.collection.writing.write_dataset`. ``docs/datasets.md`` says which Gymnasium env pairs with
+:func:`~sb3_modap.datasets.writing.write_dataset`. ``docs/datasets.md`` says which Gymnasium env pairs with
 which source.
 """
 
@@ -24,9 +24,9 @@ from minari.data_collector import EpisodeBuffer
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.save_util import load_from_pkl
 
-from sb3_modap.common.collection.writing import check_dataset_id, resolve_ref_scores, write_dataset
-from sb3_modap.common.data import DatasetError
+from sb3_modap.common.dataset_errors import DatasetError
 from sb3_modap.common.env_ids import env_id_of
+from sb3_modap.datasets.writing import check_dataset_id, resolve_ref_scores, write_dataset
 
 __all__ = [
     "D4RL_KEYS",

@@ -19,17 +19,17 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.utils import set_random_seed
 
-from sb3_modap.common.collection.episodes import make_env, run_episodes
-from sb3_modap.common.collection.sb3_models import load_sb3_model
 from sb3_modap.common.d4rl import reference_scores
 from sb3_modap.common.env_ids import env_id_of
 from sb3_modap.common.save_util import atomic_directory
+from sb3_modap.datasets.episodes import make_env, run_episodes
+from sb3_modap.datasets.sb3_models import load_sb3_model
 
 __all__ = ["PolicyLike", "check_dataset_id", "collect_dataset", "resolve_ref_scores", "write_dataset"]
 
 AUTHOR = "sb3-modap"
-_VERSION = (Path(__file__).resolve().parents[2] / "version.txt").read_text().strip()
-CODE_PERMALINK = f"sb3_modap.common.collection (sb3-modap {_VERSION})"
+_VERSION = (Path(__file__).resolve().parents[1] / "version.txt").read_text().strip()
+CODE_PERMALINK = f"sb3_modap.datasets (sb3-modap {_VERSION})"
 
 PolicyLike = str | BaseAlgorithm | BasePolicy
 
