@@ -126,10 +126,16 @@ class MoDAP(OfflineAlgorithm):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpGruPolicy": MlpGruPolicy}
-    # settings added after 0.2.0: the class attribute is the value of zips saved without them
+    # Settings added after 0.1.0, for an object restored without __init__ whose state predates them. SB3's load
+    # runs __init__ before it sets the saved attributes, so a zip that lacks one gets the constructor's default.
+    rollout_horizon: int | None = None
+    fidelity_coef: float = 0.0
+    actor_bc_coef: float = 0.0
+    diversity_starts: str = "data"
     uncertainty_normalization: str | None = None
     rollout_uncertainty_quantile: float | None = None
     bc_warmup_steps: int = 0
+    diversity_probe: bool = True
     policy: MlpGruPolicy
     actor: RecurrentActor
     critic: RecurrentCritic
@@ -182,34 +188,52 @@ class MoDAP(OfflineAlgorithm):
         diversity_probe: bool = True,
         _init_setup_model: bool = True,
     ):
+        # the arguments with a range or a set of values, checked (args); the others are used as given
         args = check_arguments(locals())
         super().__init__(
-            policy, env, dataset, learning_rate, batch_size=args["batch_size"], tau=args["tau"], gamma=args["gamma"],
-            policy_kwargs=policy_kwargs, stats_window_size=stats_window_size, tensorboard_log=tensorboard_log,
-            verbose=verbose, seed=seed, device=device, load_dataset=_init_setup_model,
-        )  # fmt: skip
-        self.ent_coef, self.target_entropy = ent_coef, target_entropy
+            policy,
+            env,
+            dataset,
+            learning_rate,
+            batch_size=args["batch_size"],
+            tau=args["tau"],
+            gamma=args["gamma"],
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            load_dataset=_init_setup_model,
+        )
+        self.ent_coef = ent_coef
+        self.target_entropy = target_entropy
         self.target_update_interval = args["target_update_interval"]
-        self.n_models, self.n_init_models = args["n_models"], args["n_init_models"]
-        self.rollout_length, self.rollout_batch_size, self.rollout_freq = (
-            args["rollout_length"], args["rollout_batch_size"], args["rollout_freq"]
-        )  # fmt: skip
-        self.model_retain_iterations, self.real_ratio = args["model_retain_iterations"], args["real_ratio"]
+        self.n_models = args["n_models"]
+        self.n_init_models = args["n_init_models"]
+        self.rollout_length = args["rollout_length"]
         self.rollout_horizon = args["rollout_horizon"]
-        self.hidden_refresh_freq, self.obs_clip_margin = args["hidden_refresh_freq"], args["obs_clip_margin"]
+        self.rollout_batch_size = args["rollout_batch_size"]
+        self.rollout_freq = args["rollout_freq"]
+        self.model_retain_iterations = args["model_retain_iterations"]
+        self.real_ratio = args["real_ratio"]
+        self.hidden_refresh_freq = args["hidden_refresh_freq"]
+        self.obs_clip_margin = args["obs_clip_margin"]
         self.diversity_regularizer = make_diversity_regularizer(diversity_regularizer, obs_clip_margin=self.obs_clip_margin)
-        self.diversity_coef, self.diversity_batch_size = args["diversity_coef"], args["diversity_batch_size"]
+        self.diversity_coef = args["diversity_coef"]
         self.fidelity_coef = args["fidelity_coef"]
+        self.diversity_batch_size = args["diversity_batch_size"]
         self.diversity_starts = args["diversity_starts"]
-        self.model_update_steps, self.dynamics_batch_size = args["model_update_steps"], args["dynamics_batch_size"]
+        self.model_update_steps = args["model_update_steps"]
+        self.dynamics_batch_size = args["dynamics_batch_size"]
+        self.actor_bc_coef = args["actor_bc_coef"]
+        self.bc_warmup_steps = args["bc_warmup_steps"]
         self.uncertainty_penalty = args["uncertainty_penalty"]
         self.uncertainty_normalization = args["uncertainty_normalization"]
         self.rollout_uncertainty_quantile = args["rollout_uncertainty_quantile"]
-        self.actor_bc_coef = args["actor_bc_coef"]
-        self.bc_warmup_steps = args["bc_warmup_steps"]
-        self.diversity_probe = bool(diversity_probe)
         self.dynamics_kwargs = dict(dynamics_kwargs or {})
         self.termination_fn = termination_fn
+        self.diversity_probe = bool(diversity_probe)
         self._pretrained_dynamics = DynamicsEnsemble.load(dynamics, device="cpu") if isinstance(dynamics, str) else dynamics
         # the last model update's statistics (also logged under dynamics/)
         self.dynamics_stats: dict[str, float] = {}
@@ -222,7 +246,12 @@ class MoDAP(OfflineAlgorithm):
 
     @property
     def _segments_per_start(self) -> int:
-        return (getattr(self, "rollout_horizon", None) or self.rollout_length) // self.rollout_length
+        return (self.rollout_horizon or self.rollout_length) // self.rollout_length
+
+    @property
+    def _model_buffer_capacity(self) -> int:
+        """Segments the model buffer keeps: those of the last ``model_retain_iterations`` iterations' rollouts."""
+        return self.rollout_batch_size * self._segments_per_start * self.model_retain_iterations
 
     # ------------------------------------------------------------------ setup
     def _setup_model(self) -> None:
@@ -318,7 +347,7 @@ class MoDAP(OfflineAlgorithm):
         stats: dict[str, list[th.Tensor]] = {
             "actor_loss": [], "critic_loss": [], "ent_coef": [], "ent_coef_loss": [], "actor_bc_loss": []
         }  # fmt: skip
-        actor_bc_coef = getattr(self, "actor_bc_coef", 0.0)  # zips of 0.2.0 and earlier have none
+        actor_bc_coef = self.actor_bc_coef
         for _ in range(gradient_steps):
             n_real = self._n_real(batch_size)
             batch = self._sample_batch(batch_size)
@@ -391,19 +420,11 @@ class MoDAP(OfflineAlgorithm):
     def _generate_rollouts(self) -> None:
         """One iteration's model rollouts into the segment buffer."""
         if self.model_buffer is None:
-            capacity = self.rollout_batch_size * self._segments_per_start * self.model_retain_iterations
             dims = (self.dynamics.obs_dim, self.dynamics.action_dim, self.policy.gru_hidden_size)
-            self.model_buffer = SegmentBuffer(capacity, self.rollout_length, *dims, self.device)
+            self.model_buffer = SegmentBuffer(self._model_buffer_capacity, self.rollout_length, *dims, self.device)
         self.policy.set_training_mode(False)
         starts = self.real_buffer.sample(self.rollout_batch_size)
-        scale, cutoff, data_mean = self._uncertainty_reference()
-        segments, stats = model_rollout(
-            self.policy, self.dynamics, starts, self.rollout_length, self._termination, self.obs_clip_margin,
-            self.uncertainty_penalty, horizon=self._segments_per_start * self.rollout_length,
-            uncertainty_scale=scale, max_uncertainty=cutoff,
-        )  # fmt: skip
-        if data_mean is not None:
-            stats["data_uncertainty_mean"] = data_mean
+        segments, stats = self._model_rollout(self.policy, starts)
         self.model_buffer.add(segments)
         for name, value in stats.items():
             self.logger.record(f"rollout/{name}", value)
@@ -411,6 +432,25 @@ class MoDAP(OfflineAlgorithm):
             self._returns_to_go = self.real_buffer.returns_to_go(self.gamma)
         for name, value in real_value_check(self.critic, self.real_buffer, self._returns_to_go).items():
             self.logger.record(f"train/{name}", value)
+
+    def _model_rollout(self, policy: MlpGruPolicy, starts: SegmentSamples) -> tuple[SegmentSamples, dict[str, float]]:
+        """:func:`model_rollout` in the elites, with this model's rollout settings."""
+        scale, cutoff, data_mean = self._uncertainty_reference()
+        segments, stats = model_rollout(
+            policy,
+            self.dynamics,
+            starts,
+            self.rollout_length,
+            self._termination,
+            self.obs_clip_margin,
+            self.uncertainty_penalty,
+            horizon=self._segments_per_start * self.rollout_length,
+            uncertainty_scale=scale,
+            max_uncertainty=cutoff,
+        )
+        if data_mean is not None:
+            stats["data_uncertainty_mean"] = data_mean
+        return segments, stats
 
     def _data_uncertainty(self) -> th.Tensor:
         """The elites' penalty uncertainty at (up to) 10,000 of the dataset's transitions, evenly spaced: no draw."""
@@ -457,10 +497,10 @@ class MoDAP(OfflineAlgorithm):
         # frozen models (MAPLE-style): one no-grad evaluation of the MI objective, for comparison with MoDAP runs
         probe = MutualInformationRegularizer(self.rollout_length, obs_clip_margin=self.obs_clip_margin)
         scorer = probe if regularizer is None or frozen else regularizer
-        steps = (1 if getattr(self, "diversity_probe", True) else 0) if frozen else self.model_update_steps
+        steps = (1 if self.diversity_probe else 0) if frozen else self.model_update_steps
         if steps > 0:
             scorer.check(self.dynamics)
-        fidelity_coef = getattr(self, "fidelity_coef", 0.0)  # zips of 0.2.0 and earlier have none
+        fidelity_coef = self.fidelity_coef
         if not frozen and not self.dynamics.has_reference:
             # the reference of the fidelity trust region and diagnostics: the ensemble as pre-trained
             self.dynamics.set_reference()
@@ -560,8 +600,9 @@ class MoDAP(OfflineAlgorithm):
 
     def _set_replay_buffer_state(self, state: dict[str, Any]) -> None:
         sizes = (self.rollout_length, self.dynamics.obs_dim, self.dynamics.action_dim, self.policy.gru_hidden_size)
-        capacity = self.rollout_batch_size * self._segments_per_start * self.model_retain_iterations
-        self.model_buffer = SegmentBuffer.from_state_dict(state["model_buffer"], capacity, *sizes, device=self.device)
+        self.model_buffer = SegmentBuffer.from_state_dict(
+            state["model_buffer"], self._model_buffer_capacity, *sizes, device=self.device
+        )
         # the real GRU states of the saved run's last refresh, recomputed when the real buffer is (re)built
         self._saved_hidden_encoders, self._real_buffer = state.get("hidden_encoder_states"), None
 
