@@ -23,6 +23,7 @@ from sb3_modap import DiversityRegularizer, MlpGruPolicy, MoDAP
 from sb3_modap.common.dataset_errors import DatasetError
 from sb3_modap.common.embedded import EMBEDDED_BEHAVIOUR_RETURNS, EMBEDDED_DATASETS
 from sb3_modap.common.rollout import model_rollout
+from sb3_modap.common.termination import get_termination_fn
 
 TINY = dict(
     n_models=2,
@@ -441,6 +442,48 @@ def test_rollout_horizon_fills_the_buffer_with_chained_segments(dataset):
     assert model.model_buffer.capacity == 3 * TINY["rollout_batch_size"] * model.model_retain_iterations
     with pytest.raises(ValueError, match="rollout_horizon must be a multiple of rollout_length=3, got 4"):
         MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **{**TINY, "rollout_horizon": 4})
+
+
+class ElitesAsAStandIn:
+    """A rollout source doing what the default does, through the public ``model_rollout``: it records its calls."""
+
+    def __init__(self):
+        self.model: MoDAP | None = None
+        self.starts: list[int] = []
+
+    def rollout(self, policy, starts):
+        model = self.model
+        assert model is not None
+        self.starts.append(len(starts.previous_actions))
+        termination_fn = get_termination_fn(model.env_spec or model.env_id, model.termination_fn)
+        segments, stats = model_rollout(
+            policy, model.dynamics, starts, model.rollout_length, termination_fn, model.obs_clip_margin,
+            model.uncertainty_penalty,
+        )  # fmt: skip
+        return segments, {**stats, "stand_in": 1.0}
+
+
+def test_rollout_source_replaces_only_where_rollouts_come_from(dataset, tmp_path):
+    source = ElitesAsAStandIn()
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, rollout_source=source, **TINY)
+    source.model = model
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(40, log_interval=20)
+    # one call per iteration (steps 0, 16 and 32), each with rollout_batch_size starts of the real data
+    assert source.starts == [TINY["rollout_batch_size"]] * 3
+    with open(tmp_path / "progress.csv") as file:
+        assert any(row.get("rollout/stand_in") == "1.0" for row in csv.DictReader(file))
+    # the same rollouts as the default source: the same training, to the bit
+    default = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **TINY)
+    default.set_logger(configure(str(tmp_path / "default"), ["csv"]))
+    default.learn(40, log_interval=20)
+    assert all(th.equal(a, b) for a, b in zip(params_of(model), params_of(default)))
+    # not saved (it may hold an env): the loaded model rolls out in its elites, or in the source given to load
+    model.save(tmp_path / "model.zip")
+    assert MoDAP.load(tmp_path / "model.zip").rollout_source is None
+    assert MoDAP.load(tmp_path / "model.zip", rollout_source=source).rollout_source is source
+    with pytest.raises(TypeError, match=r"rollout_source must have a rollout\(policy, starts\)"):
+        MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, rollout_source=lambda policy, starts: None, **TINY)
 
 
 def test_integral_floats_are_ints(dataset):

@@ -1,6 +1,8 @@
-"""Model rollouts: the replay generator of the offline algorithms."""
+"""Model rollouts: the replay generator of the offline algorithms, and the seam a stand-in source plugs into."""
 
 from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
 
 import torch as th
 
@@ -10,7 +12,30 @@ from sb3_modap.common.recurrent.policies import MlpGruPolicy
 from sb3_modap.common.termination import TerminationFn
 from sb3_modap.common.type_aliases import SegmentSamples
 
-__all__ = ["SegmentBuffer", "model_rollout"]  # SegmentBuffer: moved to sb3_modap.common.buffers
+__all__ = ["RolloutSource", "SegmentBuffer", "model_rollout"]  # SegmentBuffer: moved to sb3_modap.common.buffers
+
+
+@runtime_checkable
+class RolloutSource(Protocol):
+    """
+    Where an offline algorithm's rollouts come from (``MoDAP(rollout_source=...)``). The default rolls the policy out
+    in the elite models (:func:`model_rollout`); a stand-in, such as the true simulator for a diagnostic, implements
+    :meth:`rollout` and changes nothing else of the training.
+    """
+
+    def rollout(self, policy: MlpGruPolicy, starts: SegmentSamples) -> tuple[SegmentSamples, dict[str, float]]:
+        """
+        Roll ``policy`` out from ``starts``.
+
+        :param policy: the policy (its actor acts in squashed ``[-1, 1]`` units, its GRU states carried along;
+            ``policy.unscale_action_tensor`` gives the env's units)
+        :param starts: start states drawn from the real data, ``k``-step segments: ``observations[:, 0]``,
+            ``previous_actions``, ``actor_hidden`` and ``critic_hidden`` are the start
+        :return: ``k``-step segments as :func:`model_rollout` returns them (squashed actions, masks 0 after a
+            termination, the GRU states and previous action at each segment's first state) and statistics, logged
+            under ``rollout/``
+        """
+        ...
 
 
 @th.no_grad()

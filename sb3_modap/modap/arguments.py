@@ -55,4 +55,9 @@ def check_arguments(arguments: dict[str, Any]) -> dict[str, Any]:
     checked["uncertainty_normalization"] = arguments["uncertainty_normalization"]
     for key in sorted(set(arguments["dynamics_kwargs"] or {}) & _NOT_DYNAMICS_KWARGS):
         raise ValueError(f"Pass {key!r} to MoDAP itself, not in dynamics_kwargs")
+    source = arguments["rollout_source"]
+    if source is not None and not callable(getattr(source, "rollout", None)):
+        raise TypeError(
+            f"rollout_source must have a rollout(policy, starts) -> (segments, stats) method, got {type(source).__name__}"
+        )
     return checked

@@ -9,7 +9,7 @@ import torch as th
 
 from sb3_modap.common.dynamics import DynamicsEnsemble
 from sb3_modap.common.recurrent.buffers import OfflineSegmentBuffer
-from sb3_modap.common.recurrent.policies import MlpGruPolicy, RecurrentCritic
+from sb3_modap.common.recurrent.policies import MlpGruPolicy, RecurrentActor, RecurrentCritic
 from sb3_modap.common.type_aliases import SegmentSamples
 
 
@@ -68,7 +68,12 @@ def fidelity_summary(ratios: th.Tensor) -> dict[str, float]:
 
 @th.no_grad()
 def real_value_check(
-    critic: RecurrentCritic, real_buffer: OfflineSegmentBuffer, returns_to_go: th.Tensor, n: int = 1024
+    critic: RecurrentCritic,
+    real_buffer: OfflineSegmentBuffer,
+    returns_to_go: th.Tensor,
+    n: int = 1024,
+    starts: th.Tensor | None = None,
+    actor: RecurrentActor | None = None,
 ) -> dict[str, float]:
     """
     The critics' Q on real transitions next to the data's Monte-Carlo return from them: overestimation shows as
@@ -78,15 +83,23 @@ def real_value_check(
     :param real_buffer: the real data, with the critics' GRU states
     :param returns_to_go: :meth:`OfflineSegmentBuffer.returns_to_go` of the same buffer
     :param n: transitions sampled
+    :param starts: the transitions to check, ``(batch,)`` flat indices (``None``: ``n`` drawn uniformly)
+    :param actor: the actor whose deterministic action's Q is also reported (``q_pi_real``; ``None``: not reported)
     :return: ``q_real``, ``mc_return_real`` and their difference ``q_overestimation``, means over the sample
     """
-    starts = real_buffer.sample_indices(n)
+    starts = real_buffer.sample_indices(n) if starts is None else starts
     segments = real_buffer.segments(starts)
     first_obs, first_action = segments.observations[:, :1], segments.actions[:, :1]
-    latent = critic.encoder(first_obs, segments.previous_actions.unsqueeze(1), segments.critic_hidden)
+    previous = segments.previous_actions.unsqueeze(1)
+    latent = critic.encoder(first_obs, previous, segments.critic_hidden)
     q_real = critic(first_obs, latent, first_action).min(dim=0).values.mean().item()
     mc_return = returns_to_go[starts].mean().item()
-    return {"q_real": q_real, "mc_return_real": mc_return, "q_overestimation": q_real - mc_return}
+    result = {"q_real": q_real, "mc_return_real": mc_return, "q_overestimation": q_real - mc_return}
+    if actor is not None:
+        actor_latent = actor.encoder(first_obs, previous, segments.actor_hidden)  # (batch, 1, hidden)
+        action = actor.act(first_obs[:, 0], actor_latent[:, 0], deterministic=True)
+        result["q_pi_real"] = critic(first_obs, latent, action.unsqueeze(1)).min(dim=0).values.mean().item()
+    return result
 
 
 def mean_statistics(stats_list: list[dict[str, Any]], device: th.device) -> dict[str, float]:

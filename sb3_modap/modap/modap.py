@@ -17,7 +17,7 @@ from sb3_modap.common.buffers import SegmentBuffer, concat_segments, masked_mean
 from sb3_modap.common.dynamics import DynamicsEnsemble
 from sb3_modap.common.offline_algorithm import OfflineAlgorithm
 from sb3_modap.common.recurrent.buffers import OfflineSegmentBuffer
-from sb3_modap.common.rollout import model_rollout
+from sb3_modap.common.rollout import RolloutSource, model_rollout
 from sb3_modap.common.termination import TerminationFn, get_termination_fn
 from sb3_modap.common.type_aliases import SegmentSamples, TransitionSamples
 from sb3_modap.modap.arguments import check_arguments, check_diversity_starts
@@ -122,6 +122,11 @@ class MoDAP(OfflineAlgorithm):
         objective once per iteration without gradients, logged as ``dynamics/diversity_loss`` and
         ``dynamics/posterior_accuracy`` to compare with MoDAP runs (one MI loss evaluation per iteration; ``False``
         skips it)
+    :param rollout_source: where each iteration's rollouts come from: an object with
+        ``rollout(policy, starts) -> (segments, stats)`` (:class:`~sb3_modap.common.rollout.RolloutSource`), given
+        ``rollout_batch_size`` start states of the real data; ``None`` (default) rolls out in the elite models
+        (:func:`~sb3_modap.common.rollout.model_rollout` with the settings above). A stand-in (the true simulator, for a
+        diagnostic) changes nothing else of the training. Not saved: pass it to ``load`` again
     :param _init_setup_model: whether to build the networks at creation
     """
 
@@ -186,6 +191,7 @@ class MoDAP(OfflineAlgorithm):
         seed: int | None = None,
         device: th.device | str = "auto",
         diversity_probe: bool = True,
+        rollout_source: RolloutSource | None = None,
         _init_setup_model: bool = True,
     ):
         # the arguments with a range or a set of values, checked (args); the others are used as given
@@ -234,6 +240,7 @@ class MoDAP(OfflineAlgorithm):
         self.dynamics_kwargs = dict(dynamics_kwargs or {})
         self.termination_fn = termination_fn
         self.diversity_probe = bool(diversity_probe)
+        self.rollout_source = rollout_source
         self._pretrained_dynamics = DynamicsEnsemble.load(dynamics, device="cpu") if isinstance(dynamics, str) else dynamics
         # the last model update's statistics (also logged under dynamics/)
         self.dynamics_stats: dict[str, float] = {}
@@ -418,13 +425,14 @@ class MoDAP(OfflineAlgorithm):
                 self.record_on_device(f"train/{name}", th.stack(values).mean())
 
     def _generate_rollouts(self) -> None:
-        """One iteration's model rollouts into the segment buffer."""
+        """One iteration's rollouts from ``rollout_source`` (the elites by default) into the segment buffer."""
         if self.model_buffer is None:
             dims = (self.dynamics.obs_dim, self.dynamics.action_dim, self.policy.gru_hidden_size)
             self.model_buffer = SegmentBuffer(self._model_buffer_capacity, self.rollout_length, *dims, self.device)
         self.policy.set_training_mode(False)
         starts = self.real_buffer.sample(self.rollout_batch_size)
-        segments, stats = self._model_rollout(self.policy, starts)
+        source = self.rollout_source
+        segments, stats = self._model_rollout(self.policy, starts) if source is None else source.rollout(self.policy, starts)
         self.model_buffer.add(segments)
         for name, value in stats.items():
             self.logger.record(f"rollout/{name}", value)
@@ -434,7 +442,7 @@ class MoDAP(OfflineAlgorithm):
             self.logger.record(f"train/{name}", value)
 
     def _model_rollout(self, policy: MlpGruPolicy, starts: SegmentSamples) -> tuple[SegmentSamples, dict[str, float]]:
-        """:func:`model_rollout` in the elites, with this model's rollout settings."""
+        """The default rollout source: :func:`model_rollout` in the elites, with this model's rollout settings."""
         scale, cutoff, data_mean = self._uncertainty_reference()
         segments, stats = model_rollout(
             policy,
@@ -607,6 +615,7 @@ class MoDAP(OfflineAlgorithm):
         self._saved_hidden_encoders, self._real_buffer = state.get("hidden_encoder_states"), None
 
     def _excluded_save_params(self) -> list[str]:
+        # the rollout source is the caller's object (an env, say): not saved, load(path, rollout_source=...) sets it
         excluded = ["actor", "critic", "critic_target", "dynamics", "_real_buffer", "model_buffer", "_termination"]
         return [
             *super()._excluded_save_params(),
@@ -614,6 +623,7 @@ class MoDAP(OfflineAlgorithm):
             "_returns_to_go",
             "_pretrained_dynamics",
             "_saved_hidden_encoders",
+            "rollout_source",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
