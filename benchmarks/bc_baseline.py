@@ -1,4 +1,4 @@
-"""Behaviour cloning on a Minari dataset: the level the issue-14 curves are compared with ("BC reaches the data's").
+"""Behaviour cloning on a Minari dataset: the level the learning curves are compared with ("BC reaches the data's").
 
 A deterministic MLP policy (256x256, ReLU, tanh output in the dataset's action bounds) regresses the dataset's
 actions (MSE, Adam 1e-3, batch 256), evaluated with deterministic actions in the dataset's env every

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU check of issue 10, for one CUDA GPU (at most 8 minutes on one H100):
+# The GPU check (updates/s at the paper's sizes), for one CUDA GPU (at most 8 minutes on one H100):
 #   1. the test suite without the tests marked slow, on CUDA (device="auto" puts every test's model on the GPU);
 #   2. benchmarks/throughput.py at the paper's sizes on CUDA, one repeat: updates/s of each part and the projected
 #      hours for 1M updates, written to benchmarks/results/throughput_cuda.{md,json}.

@@ -1,9 +1,9 @@
 """Learning curves: MAPLE-mode (with and without the 0.25 penalty) and MoDAP on locally made medium datasets.
 
-The issue-14 protocol, run through the benchmark suite (``python -m sb3_modap.benchmark``): every method and seed of a
-dataset starts from one shared pre-trained ensemble; each job writes its normalised-score curve; the suite writes
-``table.md`` and ``curves.png``. CPU protocol (reduced sizes and issue 14's 50-step model rollouts cut into 5-step
-segments), about 85 minutes on 2 cores per dataset for 3 methods x 2 seeds x 15k steps::
+The long-rollout protocol of the learning diagnostics, run through the benchmark suite (``python -m
+sb3_modap.benchmark``): every method and seed of a dataset starts from one shared pre-trained ensemble; each job writes
+its normalised-score curve; the suite writes ``table.md`` and ``curves.png``. CPU protocol (reduced sizes and 50-step
+model rollouts cut into 5-step segments), about 85 minutes on 2 cores per dataset for 3 methods x 2 seeds x 15k steps::
 
     python benchmarks/learning.py                                   # Hopper and Walker2d, seeds 0 1
     python benchmarks/learning.py --datasets local/hopper/medium-v0 --steps 22500   # extends finished jobs

@@ -1,4 +1,4 @@
-"""Diagnostics of issue 14: why MAPLE-mode (frozen models) does not learn Hopper.
+"""Learning diagnostics: why MAPLE-mode (frozen models) does not learn Hopper (``results/learning_diagnostics/``).
 
 Sub-commands (run each with ``OMP_NUM_THREADS=1``):
 
@@ -8,7 +8,8 @@ Sub-commands (run each with ``OMP_NUM_THREADS=1``):
         --ensemble logs/diag/hopper_ensemble.pt --max-epochs 40
 
 ``train``  MAPLE-mode training at reduced sizes with periodic diagnostics; ``--rollouts sim`` replaces the ensemble
-by MuJoCo (k-step rollouts from dataset states in the true simulator, rewards and terminations of the real env)::
+by MuJoCo (k-step rollouts from dataset states in the true simulator, rewards and terminations of the real env) as
+MoDAP's ``rollout_source``: the rest of the training is the package's, unchanged::
 
     python benchmarks/learning_diagnostics.py train --rollouts model --steps 20000 --out logs/diag/model.json
     python benchmarks/learning_diagnostics.py train --rollouts sim --steps 20000 --out logs/diag/sim.json
@@ -67,11 +68,13 @@ import numpy as np
 import torch as th
 
 from sb3_modap import MoDAP
-from sb3_modap.common.buffers import SegmentBuffer
-from sb3_modap.common.data import load_offline_data
+from sb3_modap.common.data import OfflineData, load_offline_data
 from sb3_modap.common.dynamics import DynamicsEnsemble
+from sb3_modap.common.recurrent.policies import MlpGruPolicy
 from sb3_modap.common.rollout import model_rollout
+from sb3_modap.common.termination import TerminationFn, get_termination_fn
 from sb3_modap.common.type_aliases import SegmentSamples
+from sb3_modap.modap.diagnostics import real_value_check
 
 
 # ----------------------------------------------------------------------------- the true simulator
@@ -152,52 +155,45 @@ def sim_rollout(
     return seg, stats
 
 
-class SimRolloutMoDAP(MoDAP):
-    """MoDAP whose rollouts are done in the true simulator instead of the ensemble (a diagnostic)."""
+class SimulatorRollouts:
+    """
+    MoDAP's ``rollout_source`` in the true simulator (a diagnostic): the same k-step segments from the same dataset
+    starts, stepped by MuJoCo instead of the elites.
 
-    sim_env_id: str = "Hopper-v5"
-    policy_start_fraction: float = 0.0
+    :param env_id: the MuJoCo env the dataset was recorded on
+    :param policy_start_fraction: the share of starts replaced by states the current (stochastic) policy visits in the
+        real env, with their GRU states (a control, not offline RL)
+    """
 
-    def _generate_rollouts(self) -> None:
-        if not hasattr(self, "_stepper"):
-            self._stepper = MujocoStepper(self.sim_env_id)
-        if self.model_buffer is None:
-            self.model_buffer = SegmentBuffer(
-                self.rollout_batch_size * self.model_retain_iterations,
-                self.rollout_length,
-                self.dynamics.obs_dim,
-                self.dynamics.action_dim,
-                self.policy.gru_hidden_size,
-                self.device,
-            )
-        self.policy.set_training_mode(False)
-        n_own = round(self.policy_start_fraction * self.rollout_batch_size)
-        start = self.real_buffer.sample(self.rollout_batch_size - n_own)
-        if n_own > 0:  # a control, not offline RL: starts also from states the current policy visits in the env
-            own = self._own_states(n_own)
-            start = SegmentSamples(*(th.cat(fields, dim=0) for fields in zip(start, own)))
-        segments, stats = sim_rollout(self.policy, self._stepper, start, self.rollout_length)
-        self.model_buffer.add(segments)
-        for name, value in stats.items():
-            self.logger.record(f"rollout/{name}", value)
+    def __init__(self, env_id: str, policy_start_fraction: float = 0.0):
+        self.env_id, self.policy_start_fraction = env_id, policy_start_fraction
+        self.stepper = MujocoStepper(env_id)
+        self._own_env: gym.Env | None = None
+        self._own_seed = 50_000
 
-    def _update_dynamics(self) -> None:  # the models are not used
-        return
+    def rollout(self, policy: MlpGruPolicy, starts: SegmentSamples) -> tuple[SegmentSamples, dict[str, float]]:
+        k, n = starts.actions.shape[1], len(starts.previous_actions)
+        n_own = round(self.policy_start_fraction * n)
+        stats: dict[str, float] = {}
+        if n_own > 0:
+            own = self._own_states(policy, n_own, k)
+            starts = SegmentSamples(*(th.cat([field[: n - n_own], extra]) for field, extra in zip(starts, own)))
+            stats["own_states"] = float(n_own)
+        segments, sim_stats = sim_rollout(policy, self.stepper, starts, k)
+        return segments, {**sim_stats, **stats}
 
     @th.no_grad()
-    def _own_states(self, n: int) -> SegmentSamples:
+    def _own_states(self, policy: MlpGruPolicy, n: int, k: int) -> SegmentSamples:
         """``n`` states visited by the current (stochastic) policy in the real env, with their GRU states."""
-        if not hasattr(self, "_own_env"):
-            self._own_env = gym.make(self.sim_env_id)
-            self._own_seed = 50_000
-        env, k = self._own_env, self.rollout_length
-        hs = self.policy.gru_hidden_size
+        if self._own_env is None:
+            self._own_env = gym.make(self.env_id)
+        env, hs = self._own_env, policy.gru_hidden_size
         rec: dict[str, list[th.Tensor]] = {"obs": [], "prev": [], "ha": [], "hc": []}
         while len(rec["obs"]) < n:
             o, _ = env.reset(seed=self._own_seed)
             self._own_seed += 1
             ha, hc = th.zeros(1, hs), th.zeros(1, hs)
-            prev = th.zeros(1, self.policy.action_dim)
+            prev = th.zeros(1, policy.action_dim)
             done = False
             while not done and len(rec["obs"]) < n:
                 ot = th.as_tensor(o, dtype=th.float32)[None]
@@ -205,17 +201,16 @@ class SimRolloutMoDAP(MoDAP):
                 rec["prev"].append(prev[0])
                 rec["ha"].append(ha[0])
                 rec["hc"].append(hc[0])
-                a, ha = self.actor.step(ot, prev, ha)
-                hc = self.critic.encoder.step(ot, prev, hc)
-                o, _, term, trunc, _ = env.step(self.policy.unscale_action_tensor(a)[0].numpy())
+                a, ha = policy.actor.step(ot, prev, ha)
+                hc = policy.critic.encoder.step(ot, prev, hc)
+                o, _, term, trunc, _ = env.step(policy.unscale_action_tensor(a)[0].numpy())
                 prev = a
                 done = term or trunc
         obs = th.stack(rec["obs"])
         m = len(obs)
-        self.logger.record("rollout/own_states", m)
         return SegmentSamples(
             observations=obs.unsqueeze(1).repeat(1, k + 1, 1),
-            actions=th.zeros(m, k, self.policy.action_dim),
+            actions=th.zeros(m, k, policy.action_dim),
             previous_actions=th.stack(rec["prev"]),
             rewards=th.zeros(m, k),
             terminations=th.zeros(m, k),
@@ -225,44 +220,31 @@ class SimRolloutMoDAP(MoDAP):
         )
 
 
-def discounted_reward_to_go(model: MoDAP, gamma: float) -> tuple[np.ndarray, np.ndarray]:
-    """MC discounted return of every dataset transition within its episode, and whether it is exact.
-
-    Exact: the episode terminated, or the truncated tail is beyond 400 steps (gamma^400 < 2%)."""
-    data = model.offline_data
-    g = np.zeros(data.n_transitions, dtype=np.float64)
+def exact_returns(data: OfflineData | None) -> np.ndarray:
+    """Whether each transition's Monte-Carlo return is its value: its episode terminated, or the truncated tail is
+    beyond 400 steps (gamma^400 < 2%)."""
+    assert data is not None, "the model's dataset is attached (set_dataset) before its returns are read"
     exact = np.zeros(data.n_transitions, dtype=bool)
-    for e in range(data.n_episodes):
-        s, length = data.episode_starts[e], data.episode_lengths[e]
-        r = data.rewards[s : s + length].astype(np.float64)
-        acc = 0.0
-        out = np.zeros(length)
-        for t in range(length - 1, -1, -1):
-            acc = r[t] + gamma * acc
-            out[t] = acc
-        g[s : s + length] = out
-        terminated = bool(data.terminations[s + length - 1])
-        remaining = length - np.arange(length)
-        exact[s : s + length] = terminated | (remaining > 400)
-    return g, exact
+    for start, length in zip(data.episode_starts, data.episode_lengths):
+        terminated = bool(data.terminations[start + length - 1])
+        exact[start : start + length] = terminated | (length - np.arange(length) > 400)
+    return exact
 
 
-@th.no_grad()
-def q_on_real(model: MoDAP, idx: np.ndarray, mc: np.ndarray) -> dict[str, float]:
-    real = model.real_buffer
-    it = th.as_tensor(idx)
-    obs, prev = real.observations[it], real.scaled_previous_actions[it]
-    z = model.critic.encoder.step(obs, prev, real.critic_hidden[it])
-    q_data = model.critic(obs, z, real.scaled_actions[it]).min(0).values
-    za = model.actor.encoder.step(obs, prev, real.actor_hidden[it])
-    a_pi = model.actor.act(obs, za, deterministic=True)
-    q_pi = model.critic(obs, z, a_pi).min(0).values
+def q_on_real(model: MoDAP, idx: np.ndarray, returns_to_go: th.Tensor) -> dict[str, float]:
+    """The package's :func:`real_value_check` on the given dataset transitions, with the actor's action's Q too."""
+    check = real_value_check(model.critic, model.real_buffer, returns_to_go, starts=th.as_tensor(idx), actor=model.actor)
     return {
-        "q_data_mean": float(q_data.mean()),
-        "q_pi_mean": float(q_pi.mean()),
-        "mc_data_mean": float(mc[idx].mean()),
-        "q_data_minus_mc": float((q_data.numpy() - mc[idx]).mean()),
+        "q_data_mean": check["q_real"],
+        "q_pi_mean": check["q_pi_real"],
+        "mc_data_mean": check["mc_return_real"],
+        "q_data_minus_mc": check["q_overestimation"],
     }
+
+
+def termination_of(model: MoDAP) -> TerminationFn:
+    """The termination rule the model's rollouts use (its env's, or the one it was given)."""
+    return get_termination_fn(model.env_spec or model.env_id, model.termination_fn)
 
 
 def evaluate(model: MoDAP, env_id: str, n_episodes: int, seed: int) -> dict[str, Any]:
@@ -321,7 +303,7 @@ def replay_check(model: MoDAP, stepper: MujocoStepper, n: int) -> dict[str, floa
         model.dynamics,
         start,
         model.rollout_length,
-        model._termination,
+        termination_of(model),
         obs_clip_margin=model.obs_clip_margin,
         uncertainty_penalty=model.uncertainty_penalty,
     )
@@ -352,8 +334,8 @@ def replay_check(model: MoDAP, stepper: MujocoStepper, n: int) -> dict[str, floa
 
 
 # ----------------------------------------------------------------------------- commands
-def make_model(args: argparse.Namespace, env: gym.Env, cls: type[MoDAP] = MoDAP) -> MoDAP:
-    kwargs = dict(
+def make_model(args: argparse.Namespace, env: gym.Env, **overrides: Any) -> MoDAP:
+    kwargs: dict[str, Any] = dict(
         n_models=5,
         n_init_models=7,
         rollout_length=args.rollout_length,
@@ -374,7 +356,7 @@ def make_model(args: argparse.Namespace, env: gym.Env, cls: type[MoDAP] = MoDAP)
         kwargs["gamma"] = args.gamma
     if args.lib_horizon is not None:  # the package's own MoDAP(rollout_horizon=...)
         kwargs["rollout_horizon"] = args.lib_horizon
-    return cls("MlpGruPolicy", env, dataset=args.dataset, **kwargs)
+    return MoDAP("MlpGruPolicy", env, dataset=args.dataset, **{**kwargs, **overrides})
 
 
 def cmd_pretrain(args: argparse.Namespace) -> None:
@@ -408,15 +390,15 @@ def cmd_train(args: argparse.Namespace) -> None:
     if args.rollout_horizon is not None:  # the package's MoDAP(rollout_horizon=...): long model rollouts in segments
         args.lib_horizon = args.rollout_horizon
     if args.rollouts == "sim":
-        SimRolloutMoDAP.sim_env_id = args.env
-        SimRolloutMoDAP.policy_start_fraction = args.policy_start_fraction
-        model = make_model(args, env, SimRolloutMoDAP)
+        # the simulator as the rollout source; the models are not used, so neither updated nor probed
+        source = SimulatorRollouts(args.env, args.policy_start_fraction)
+        model = make_model(args, env, rollout_source=source, diversity_regularizer=None, diversity_probe=False)
     else:
         model = make_model(args, env)
     log_dir = os.path.splitext(args.out)[0] + "_logs"
     model.set_logger(configure(log_dir, ["csv", "stdout"] if args.verbose else ["csv"]))
     stepper = MujocoStepper(args.env)
-    mc, exact = discounted_reward_to_go(model, model.gamma)
+    mc, exact = model.real_buffer.returns_to_go(model.gamma), exact_returns(model.offline_data)
     rng = np.random.default_rng(123)
     probe = rng.choice(np.flatnonzero(exact), size=min(2000, int(exact.sum())), replace=False)
     record: dict[str, Any] = {"args": vars(args), "points": []}
@@ -463,7 +445,7 @@ def cmd_falls(args: argparse.Namespace) -> None:
     model = make_model(args, env)
     data = model.offline_data
     dyn: DynamicsEnsemble = model.dynamics
-    term_fn = model._termination
+    term_fn = termination_of(model)
     ends = [data.episode_starts[e] + data.episode_lengths[e] - 1 for e in range(data.n_episodes)]
     ends = np.array([i for i in ends if data.terminations[i]])
     out: dict[str, Any] = {"n_terminating_episodes": len(ends), "n_episodes": int(data.n_episodes)}
@@ -643,7 +625,7 @@ def cmd_critic(args: argparse.Namespace) -> None:
     th.manual_seed(args.seed)
     model = MoDAP.load(args.model, device="cpu", dataset=args.dataset)
     model.set_dataset(args.dataset)  # offline_data for the Monte-Carlo returns
-    returns, exact = discounted_reward_to_go(model, model.gamma)
+    returns, exact = model.real_buffer.returns_to_go(model.gamma), exact_returns(model.offline_data)
     exact_idx = np.flatnonzero(exact)
     idx = np.random.default_rng(args.seed).choice(exact_idx, min(args.replay_starts, len(exact_idx)), replace=False)
     with th.no_grad():

@@ -14,8 +14,9 @@ from typing import Any
 
 # Constructor settings of each protocol, on top of MoDAP's defaults; with the gradient steps and evaluation grid.
 # "paper": the paper's D4RL settings (MoDAP's defaults, written out so that a change of default does not move the
-# preset), for GPUs. "cpu": reduced sizes for 2 CPU cores, with issue 14's long rollouts (1,000 starts x 50 steps cut
-# into 5-step segments: the model steps of 10,000 x 5) that made Hopper learn (benchmarks/results/learning/).
+# preset), for GPUs. "cpu": reduced sizes for 2 CPU cores, with the long rollouts of the learning diagnostics (1,000
+# starts x 50 steps cut into 5-step segments: the model steps of 10,000 x 5) that made Hopper learn
+# (benchmarks/results/learning/).
 # "tiny": seconds per job, to check a set-up end to end. The regulariser's own settings
 # (diversity_coef, ...) stay MoDAP's defaults in all three.
 PROTOCOLS: dict[str, dict[str, Any]] = {

@@ -32,7 +32,7 @@ Pendulum-v1:
 # other Gymnasium MuJoCo envs with a Minari mujoco/<env>/medium-v0 dataset reuse HalfCheetah's (<<: *d4rl) and change
 # the dataset; the paper has no results on those envs, so their settings are a starting point, not tuned ones.
 # Hopper rolls each start out 50 steps, cut into k = 5 segments (the same model steps: 5,000 x 50 = 50,000 x 5): with
-# 5-step rollouts from the data's states its policy falls after 50-90 steps (issue 14, benchmarks/results/learning/).
+# 5-step rollouts from the data's states its policy falls after 50-90 steps (benchmarks/results/learning_diagnostics/REPORT.md).
 Hopper-v5:
   n_timesteps: !!float 1e6
   policy: MlpGruPolicy
