@@ -187,3 +187,29 @@ def test_a_tooling_import_of_the_algorithm_fails_the_check(tmp_path):
 def test_an_import_circle_fails_the_check(tmp_path, file, added):
     cycle = find_cycle(import_graph(copy_of_the_package(tmp_path, file, added)))
     assert cycle is not None and module_name(tmp_path / "sb3_modap" / file, tmp_path / "sb3_modap") in cycle
+
+
+def private_overrides(source: str, bases: tuple[str, ...] = ("MoDAP", "OfflineAlgorithm")) -> list[str]:
+    """The private methods that classes deriving from ``bases`` define (dunder methods aside)."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.ClassDef) and any(ast.unparse(base).split(".")[-1] in bases for base in node.bases):
+            found += [
+                f"{node.name}.{item.name}"
+                for item in node.body
+                if isinstance(item, ast.FunctionDef | ast.AsyncFunctionDef)
+                and item.name.startswith("_")
+                and not item.name.endswith("__")
+            ]
+    return found
+
+
+def test_no_benchmark_script_overrides_a_private_method_of_modap():
+    """A benchmark is a user of the package: it plugs into public seams (``rollout_source``, callbacks), or it drifts
+    from the code it measures."""
+    scripts = sorted((PACKAGE.parent / "benchmarks").glob("*.py"))
+    assert scripts
+    assert [f"{path.name}: {name}" for path in scripts for name in private_overrides(path.read_text())] == []
+    assert private_overrides("class Sim(MoDAP):\n    def _generate_rollouts(self):\n        pass\n") == [
+        "Sim._generate_rollouts"
+    ]
