@@ -35,7 +35,7 @@ from stable_baselines3.common.monitor import Monitor
 
 from sb3_modap import MoDAP
 from sb3_modap.benchmark.spec import METHODS, PROTOCOLS
-from sb3_modap.common.data import make_env_from_dataset, resolve_dataset
+from sb3_modap.common.dataset_lookup import make_env_from_dataset, resolve_dataset
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
