@@ -5,6 +5,8 @@ from __future__ import annotations
 import importlib
 import sys
 import warnings
+import zipfile
+from pathlib import Path
 
 import pytest
 
@@ -111,3 +113,17 @@ def test_new_paths_do_not_warn():
             importlib.import_module(new)
         from sb3_modap.common.buffers import SegmentBuffer, concat_segments, masked_mean  # noqa: F401
         from sb3_modap.common.data import DatasetError, OfflineData, load_offline_data  # noqa: F401
+
+
+@pytest.mark.parametrize("version", ["0.1.0", "0.2.0"])
+def test_zips_that_pickled_old_paths_load_without_warnings(version):
+    """0.1.0 and 0.2.0 pickled their regulariser as ``sb3_modap.common.diversity.MutualInformationRegularizer``: the
+    zip loads (its actions: ``tests/test_policy_update.py``) with no deprecation warning and leaves no alias behind."""
+    forget("sb3_modap.common.diversity")
+    path = Path(__file__).resolve().parent / "data" / f"modap-{version}-pendulum.zip"
+    assert b"sb3_modap.common.diversity" in zipfile.ZipFile(path).read("data")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        model = sb3_modap.MoDAP.load(path, device="cpu")
+    assert type(model.diversity_regularizer) is sb3_modap.MutualInformationRegularizer
+    assert "sb3_modap.common.diversity" not in sys.modules
