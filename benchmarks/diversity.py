@@ -225,7 +225,8 @@ def main() -> None:
         visits = policy_visits(model, env, args.policy_episodes, seed=10_000 + args.seed)
         # each method's own policy goes elsewhere: the first method's visits are one state set common to all rows
         reference.setdefault("visits", visits)  # type: ignore[arg-type]
-        measured = {"policy visits": visits, f"{args.methods[0]}-policy visits": reference["visits"], **off}
+        first_label = runs[0][0] if runs[0][1] is None else f"mi (fidelity {runs[0][1]:g})"
+        measured = {"policy visits": visits, f"{first_label}-policy visits": reference["visits"], **off}
         elite_ratio = per_elite_mse(model, *support) / np.maximum(reference["elite_mse"], 1e-12)
         std_disagreement = [standardized_disagreement(model, *points[:2], data_var) for points in [support, *off.values()]]
         row = {

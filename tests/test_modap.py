@@ -24,6 +24,7 @@ from sb3_modap.common.dataset_errors import DatasetError
 from sb3_modap.common.embedded import EMBEDDED_BEHAVIOUR_RETURNS, EMBEDDED_DATASETS
 from sb3_modap.common.rollout import model_rollout
 from sb3_modap.common.termination import get_termination_fn
+from sb3_modap.modap import modap as modap_module
 
 TINY = dict(
     n_models=2,
@@ -377,11 +378,18 @@ def test_uncertainty_penalty_lowers_rollout_rewards(dataset):
     assert stats["uncertainty_mean"] > 0
 
 
-def test_penalty_in_units_of_the_data_uncertainty_and_uncertainty_cutoff(dataset, tmp_path):
+def test_penalty_in_units_of_the_data_uncertainty_and_uncertainty_cutoff(dataset, tmp_path, monkeypatch):
     """``uncertainty_normalization="data"`` divides by the dataset's mean uncertainty; the quantile cut-off cuts
     rollouts; both are logged, saved and read back; a 0.2.0-style model without them rolls out as before."""
     settings = dict(uncertainty_penalty=1.0, uncertainty_normalization="data", rollout_uncertainty_quantile=0.5)
     model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **{**TINY, **settings})
+    calls = []
+
+    def recording_rollout(*args, **kwargs):
+        calls.append((kwargs, model._uncertainty_reference()))  # the reference of the elites rolled out
+        return model_rollout(*args, **kwargs)
+
+    monkeypatch.setattr(modap_module, "model_rollout", recording_rollout)
     model.learn(TINY["rollout_freq"])
     scale, cutoff, data_mean = model._uncertainty_reference()
     data = model.real_buffer
@@ -391,6 +399,11 @@ def test_penalty_in_units_of_the_data_uncertainty_and_uncertainty_cutoff(dataset
     th.testing.assert_close(scale, everything.mean())
     th.testing.assert_close(cutoff, everything.quantile(0.5))
     assert data_mean == pytest.approx(float(everything.mean()))
+    # the rollouts got them: the penalty divided by the data's mean uncertainty, the cut-off at its median
+    for kwargs, (expected_scale, expected_cutoff, _) in calls:
+        th.testing.assert_close(kwargs["uncertainty_scale"], expected_scale)
+        th.testing.assert_close(kwargs["max_uncertainty"], expected_cutoff)
+    assert calls and all(isinstance(kwargs["uncertainty_scale"], th.Tensor) for kwargs, _ in calls)
     logged = model.logger.name_to_value
     assert logged["rollout/data_uncertainty_mean"] > 0
     assert 0 < logged["rollout/truncation_rate"] <= 1
@@ -400,13 +413,22 @@ def test_penalty_in_units_of_the_data_uncertainty_and_uncertainty_cutoff(dataset
     # a model saved before the settings existed: the class's defaults, no scale, no cut-off
     del loaded.__dict__["uncertainty_normalization"], loaded.__dict__["rollout_uncertainty_quantile"]
     assert loaded._uncertainty_reference() == (1.0, None, None)
+    # set by load(**kwargs) (rl_zoo3's -i) without the constructor: checked at use
+    for name, value, match in [
+        ("rollout_uncertainty_quantile", 1.5, r"rollout_uncertainty_quantile must be in \[0, 1\]"),
+        ("uncertainty_normalization", "Data", "uncertainty_normalization must be 'data'"),
+    ]:
+        bad = MoDAP.load(tmp_path / "model.zip", dataset=dataset, **{name: value})
+        with pytest.raises(ValueError, match=match):
+            bad.learn(TINY["rollout_freq"], reset_num_timesteps=False)
 
 
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
         (dict(uncertainty_normalization="max"), "uncertainty_normalization must be 'data'"),
-        (dict(rollout_uncertainty_quantile=1.5), r"rollout_uncertainty_quantile must be a quantile in \[0, 1\]"),
+        (dict(rollout_uncertainty_quantile=1.5), r"rollout_uncertainty_quantile must be in \[0, 1\]"),
+        (dict(rollout_uncertainty_quantile=True), "rollout_uncertainty_quantile must be a quantile"),
         (dict(n_models=4, n_init_models=3), "n_models"),
         (dict(diversity_regularizer="entropy"), "diversity_regularizer"),
         (dict(real_ratio=1.5), "real_ratio"),

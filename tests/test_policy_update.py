@@ -28,6 +28,20 @@ def test_saved_zip_acts_as_when_saved(version):
         np.testing.assert_allclose(actions, expected, rtol=0, atol=1e-6)
 
 
+@pytest.mark.parametrize("version", ["0.1.0", "0.2.0"])
+def test_saved_zip_keeps_its_algorithm_for_settings_added_later(version, tmp_path):
+    """A setting the zip predates takes the value of the algorithm it was trained with, not today's default (the
+    fidelity trust region did not exist: off); a value given to load wins; a new zip keeps what it saved."""
+    path = DATA / f"modap-{version}-pendulum.zip"
+    model = MoDAP.load(path, device="cpu")
+    assert (model.fidelity_coef, model.actor_bc_coef, model.bc_warmup_steps) == (0.0, 0.0, 0)
+    assert (model.uncertainty_normalization, model.rollout_uncertainty_quantile) == (None, None)
+    assert MoDAP.load(path, device="cpu", fidelity_coef=2.0).fidelity_coef == 2.0
+    model.fidelity_coef = 1.0
+    model.save(tmp_path / "resaved.zip")
+    assert MoDAP.load(tmp_path / "resaved.zip", device="cpu").fidelity_coef == 1.0
+
+
 def _trained(optimizer_kwargs: dict, learning_rate: float = 3e-4) -> MoDAP:
     model = MoDAP(
         "MlpGruPolicy", "Pendulum-v1", seed=3, device="cpu", diversity_regularizer=None, learning_rate=learning_rate, **TINY,
@@ -102,21 +116,43 @@ def test_log_likelihood_of_the_actors_own_samples_is_their_log_prob():
         th.testing.assert_close(model.actor.log_likelihood(obs, latent, actions), log_prob, rtol=1e-4, atol=1e-3)
 
 
+def test_log_likelihood_of_saturated_data_actions_is_bounded():
+    """Data actions at exactly +-1 (a saturated behaviour policy): a finite likelihood with bounded gradients."""
+    model = MoDAP(
+        "MlpGruPolicy", "Pendulum-v1", seed=0, device="cpu", **TINY, policy_kwargs=dict(net_arch=[32], gru_hidden_size=8)
+    )
+    obs, latent = th.randn(8, 3), th.randn(8, 8)
+    log_prob = model.actor.log_likelihood(obs, latent, th.ones(8, 1))
+    log_prob.sum().backward()
+    grads = [p.grad for p in model.actor.parameters() if p.grad is not None]
+    assert th.isfinite(log_prob).all() and log_prob.min() > -50
+    assert all(th.isfinite(g).all() for g in grads) and max(float(g.abs().max()) for g in grads) < 1e3
+
+
 def test_bc_warm_start_imitates_on_real_minibatches_then_hands_over():
     """``bc_warmup_steps``: all-real minibatches and a likelihood-trained actor, closer to the data than plain SAC's
     after as many steps; afterwards the minibatches mix in model segments again."""
-    models = {}
+    models, imitated_at = {}, []
     for warmup in (0, 200):
         models[warmup] = MoDAP(
             "MlpGruPolicy", "Pendulum-v1", seed=0, device="cpu", diversity_regularizer=None, bc_warmup_steps=warmup,
             learning_rate=1e-3, **TINY, policy_kwargs=dict(net_arch=[32], gru_hidden_size=8),
         )  # fmt: skip
-        models[warmup].learn(200)
+        model, likelihood = models[warmup], models[warmup].actor.log_likelihood
+
+        def spy(*args, model=model, likelihood=likelihood):
+            imitated_at.append(model._n_updates)
+            return likelihood(*args)
+
+        model.actor.log_likelihood = spy  # type: ignore[method-assign]
+        model.learn(200)
     warm = models[200]
     assert _bc_error(warm) < 0.6 * _bc_error(models[0])
+    warm.learn(50, reset_num_timesteps=False)
+    assert imitated_at == list(range(200))  # exactly the first 200 updates imitate; none of the plain model's
     # the warm start is over after its 200 updates: model segments again; within it, real segments only
-    assert warm._n_updates == 200 and warm._n_real(16) == round(warm.real_ratio * 16) < 16
-    warm.bc_warmup_steps = 201
+    assert warm._n_updates == 250 and warm._n_real(16) == round(warm.real_ratio * 16) < 16
+    warm.bc_warmup_steps = 251
     assert warm._n_real(16) == 16
     with pytest.raises(ValueError, match="bc_warmup_steps"):
         MoDAP("MlpGruPolicy", "Pendulum-v1", bc_warmup_steps=-1)

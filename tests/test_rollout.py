@@ -200,16 +200,21 @@ def test_rollout_stops_at_the_first_step_above_max_uncertainty() -> None:
     seen.clear()
     th.manual_seed(0)
     segments, stats = model_rollout(policy, ensemble, start, k, never_terminate, max_uncertainty=cutoff, horizon=2 * k)
-    first = segments.masks[:n]
     expected = (th.stack(seen[:k], 1) <= cutoff).float().cumprod(1)  # the first segment's steps, rows in order
-    assert th.equal(first, expected)
-    assert 0 < first.sum() < first.numel()  # some rows cut, some not
-    assert len(segments.masks) == n + int(first[:, -1].sum())  # only rows alive to the end go on
+    assert 0 < expected.sum() < expected.numel()  # some rows cut, some not
+    # rows cut at their first step leave no segment; the others keep theirs, masked from the cut on
+    started = expected[:, 0] > 0
+    assert not started.all()
+    first = segments.masks[: int(started.sum())]
+    assert th.equal(first, expected[started])
+    second = segments.masks[int(started.sum()) :]
+    assert 0 < len(second) <= int(expected[:, -1].sum()) and (second[:, 0] > 0).all()  # only rows alive to the end go on
     assert free_stats["truncation_rate"] == 0.0 and stats["truncation_rate"] > 0
     assert stats["alive_at_horizon"] < 1.0
-    # every step cut: all masks 0, finite statistics
+    # every step cut: no segment, no reward to report, finite rates
     everything_cut, cut_stats = model_rollout(policy, ensemble, start, k, never_terminate, max_uncertainty=-1.0)
-    assert (everything_cut.masks == 0).all() and np.isfinite(cut_stats["reward_mean"])
+    assert len(everything_cut.masks) == 0 and "reward_mean" not in cut_stats
+    assert cut_stats["truncation_rate"] == 1.0 and np.isfinite(cut_stats["termination_rate"])
 
 
 def test_long_rollout_is_cut_into_chained_segments() -> None:

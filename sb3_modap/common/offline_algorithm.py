@@ -9,7 +9,7 @@ import time
 import warnings
 from collections import deque
 from collections.abc import Callable, Iterator
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
 import minari
@@ -147,6 +147,10 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     :param load_dataset: resolve and attach ``dataset`` now (``False`` when SB3's ``load`` rebuilds the object)
     :param supported_action_spaces: the action spaces the algorithm supports
     """
+
+    # settings added after earlier versions: each is also a class attribute holding the value that reproduces the
+    # algorithm of a zip saved before it existed (load sets it when the zip lacks it)
+    _settings_added_later: ClassVar[tuple[str, ...]] = ()
 
     def __init__(
         self,
@@ -500,11 +504,12 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         :return: the model
         """
         dataset = kwargs.pop("dataset", None)
+        saved: set[str] | None = None  # the attributes the zip holds (unknown for a file object)
         # zips of earlier versions pickled classes under their old module paths (moved_paths): no warning for those
         with quiet_moved_paths():
             if isinstance(path, str | pathlib.Path):
                 path = existing_zip(path)
-                check_saved_zip(path, cls.__name__, custom_objects)
+                saved = check_saved_zip(path, cls.__name__, custom_objects)
             _check_device(device)
             try:
                 model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
@@ -520,6 +525,11 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
                     f"Could not load a {cls.__name__} model from {str(path)!r}: {exc}. "
                     f"Is it a zip written by {cls.__name__}.save()?"
                 ) from exc
+        # SB3 builds the model with the constructor's defaults: a setting added after the zip was saved takes the value
+        # that reproduces the algorithm the zip was trained with instead, so a resumed run does not change algorithm
+        for name in cls._settings_added_later:
+            if saved is not None and name not in saved and name not in kwargs:
+                setattr(model, name, getattr(cls, name))
         if isinstance(dataset, minari.MinariDataset):
             model.set_dataset(dataset)
         elif dataset is not None:

@@ -61,7 +61,8 @@ def model_rollout(
     times the largest elite std norm over ``uncertainty_scale``, MAPLE-style). States are clipped to the data range
     widened by ``obs_clip_margin`` of its width, rewards to the data range (before the penalty).
     A segment stops at termination (later steps have mask 0), and a rollout at its first step whose uncertainty
-    exceeds ``max_uncertainty`` (that step and the later ones have mask 0; TATU's truncation).
+    exceeds ``max_uncertainty`` (that step and the later ones have mask 0, TATU's truncation; a segment cut at its
+    first step is dropped).
 
     :param policy: the MoDAP policy (its actor acts, with its GRU carried along)
     :param dynamics: the ensemble
@@ -112,14 +113,19 @@ def model_rollout(
                 break
         alive_at_horizon += len(elite) if elite is not None else 0
     segments = SegmentSamples(*(th.cat(fields, dim=0) for fields in zip(*chunks))) if len(chunks) > 1 else chunks[0]
-    valid = segments.masks.sum().clamp_min(1.0)  # every step cut: no division by zero
+    if max_uncertainty is not None:
+        # a rollout cut at its first step leaves a segment with no valid step: nothing to train on
+        kept = segments.masks[:, 0] > 0
+        segments = SegmentSamples(*(field[kept] for field in segments))
+    valid = segments.masks.sum()
     stats = {
-        "reward_mean": float((segments.rewards * segments.masks).sum() / valid),
-        "termination_rate": float(segments.terminations.sum() / valid),
+        "termination_rate": float(segments.terminations.sum() / valid.clamp_min(1.0)),
         # the data's mean reward beside the rollouts': a large gap means the policy found what the models get wrong
         "data_reward_mean": float(dynamics.data_reward_mean),
     }
-    stats["reward_gap"] = stats["reward_mean"] - stats["data_reward_mean"]
+    if valid > 0:  # every step cut: no reward to report
+        stats["reward_mean"] = float((segments.rewards * segments.masks).sum() / valid)
+        stats["reward_gap"] = stats["reward_mean"] - stats["data_reward_mean"]
     if horizon > rollout_length:
         stats["alive_at_horizon"] = alive_at_horizon / max(n, 1)
     if uncertainty_penalty > 0 or max_uncertainty is not None:
@@ -164,7 +170,8 @@ def _rollout_chunk(
         if uncertainty_penalty > 0 or max_uncertainty is not None:
             uncertainty = dynamics.penalty_uncertainty(step.logstd)
             reward = reward - (uncertainty_penalty / uncertainty_scale) * uncertainty
-            uncertainties.append(uncertainty.mean())
+            # over the rows still rolling out: cut or terminated ones would bias the comparison with the data's
+            uncertainties.append((uncertainty * alive).sum() / alive.sum().clamp_min(1.0))
             if max_uncertainty is not None:
                 # cut before the step the models cannot tell: it and the later ones leave the segment
                 still = alive * (uncertainty <= max_uncertainty).float()

@@ -242,7 +242,7 @@ def saved_algorithm(data: dict[str, Any]) -> str:
     return f"a {ranked[0].__name__} model{policy}" if ranked else f"another algorithm's model{policy}"
 
 
-def check_saved_zip(path: Path, algorithm: str, custom_objects: dict[str, Any] | None) -> None:
+def check_saved_zip(path: Path, algorithm: str, custom_objects: dict[str, Any] | None) -> set[str]:
     """
     Refuse, with the real cause, a zip that SB3's ``load`` would fail on with a misleading message: not a zip, an
     incomplete one, another algorithm's model, or an object whose class cannot be imported here.
@@ -250,6 +250,7 @@ def check_saved_zip(path: Path, algorithm: str, custom_objects: dict[str, Any] |
     :param path: the zip file
     :param algorithm: the name of the class loading it (``"MoDAP"``)
     :param custom_objects: the objects replacing saved ones (not checked)
+    :return: the names of the attributes the zip saved
     """
     if not zipfile.is_zipfile(path):
         raise ValueError(f"{str(path)!r} is not a zip file: it is not a model written by {algorithm}.save().")
@@ -283,6 +284,7 @@ def check_saved_zip(path: Path, algorithm: str, custom_objects: dict[str, Any] |
             ) from exc
         except Exception:  # SB3 warns about these and keeps the default
             continue
+    return set(data)
 
 
 # ---------------------------------------------------------------------------------------------- buffered data

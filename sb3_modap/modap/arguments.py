@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from sb3_modap.common.checks import as_int, check_numbers
+from sb3_modap.common.checks import as_float, as_int, check_numbers
 
 # integer arguments and their minimum; real ones and their interval (low, high, low open, high open)
 _INT_ARGUMENTS = dict.fromkeys(
@@ -32,6 +32,21 @@ def check_diversity_starts(value: Any) -> str:
     return value
 
 
+def check_uncertainty_settings(normalization: Any, quantile: Any) -> tuple[str | None, float | None]:
+    """``uncertainty_normalization`` and ``rollout_uncertainty_quantile`` if valid (the quantile a float); raises
+    ``ValueError`` naming the bad one. Also run at use: ``load(path, **kwargs)`` sets attributes unchecked."""
+    if normalization not in UNCERTAINTY_NORMALIZATIONS:
+        raise ValueError(
+            "uncertainty_normalization must be 'data' (divide by the dataset's mean uncertainty) or None (the raw "
+            f"std norm), got {normalization!r}"
+        )
+    if quantile is None:
+        return normalization, None
+    if isinstance(quantile, bool):
+        raise ValueError(f"rollout_uncertainty_quantile must be a quantile in [0, 1] or None, got {quantile!r}")
+    return normalization, as_float("rollout_uncertainty_quantile", quantile, 0.0, 1.0, False, False)
+
+
 def check_arguments(arguments: dict[str, Any]) -> dict[str, Any]:
     """The constructor arguments that have a range or a set of values, checked (integral floats become ints); raises
     ``ValueError`` naming the bad one."""
@@ -43,16 +58,9 @@ def check_arguments(arguments: dict[str, Any]) -> dict[str, Any]:
     if horizon is not None and checked["rollout_horizon"] % checked["rollout_length"]:
         raise ValueError(f"rollout_horizon must be a multiple of rollout_length={checked['rollout_length']}, got {horizon!r}")
     checked["diversity_starts"] = check_diversity_starts(arguments["diversity_starts"])
-    if arguments["uncertainty_normalization"] not in UNCERTAINTY_NORMALIZATIONS:
-        raise ValueError(
-            "uncertainty_normalization must be 'data' (divide by the dataset's mean uncertainty) or None (the raw "
-            f"std norm), got {arguments['uncertainty_normalization']!r}"
-        )
-    quantile = arguments["rollout_uncertainty_quantile"]
-    if quantile is not None and not (isinstance(quantile, (int, float)) and 0.0 <= quantile <= 1.0):
-        raise ValueError(f"rollout_uncertainty_quantile must be a quantile in [0, 1] or None, got {quantile!r}")
-    checked["rollout_uncertainty_quantile"] = None if quantile is None else float(quantile)
-    checked["uncertainty_normalization"] = arguments["uncertainty_normalization"]
+    checked["uncertainty_normalization"], checked["rollout_uncertainty_quantile"] = check_uncertainty_settings(
+        arguments["uncertainty_normalization"], arguments["rollout_uncertainty_quantile"]
+    )
     for key in sorted(set(arguments["dynamics_kwargs"] or {}) & _NOT_DYNAMICS_KWARGS):
         raise ValueError(f"Pass {key!r} to MoDAP itself, not in dynamics_kwargs")
     source = arguments["rollout_source"]

@@ -20,7 +20,7 @@ from sb3_modap.common.recurrent.buffers import OfflineSegmentBuffer
 from sb3_modap.common.rollout import RolloutSource, model_rollout
 from sb3_modap.common.termination import TerminationFn, get_termination_fn
 from sb3_modap.common.type_aliases import SegmentSamples, TransitionSamples
-from sb3_modap.modap.arguments import check_arguments, check_diversity_starts
+from sb3_modap.modap.arguments import check_arguments, check_diversity_starts, check_uncertainty_settings
 from sb3_modap.modap.diagnostics import (
     fidelity_summary,
     mean_statistics,
@@ -95,12 +95,14 @@ class MoDAP(OfflineAlgorithm):
         ``1 / alpha`` is TD3+BC's ``alpha`` (0.4 for its 2.5); 0 (default) for none
     :param bc_warmup_steps: gradient steps of a behaviour-cloning warm start (CQL's policy warm-up): their
         minibatches are all real segments and the actor maximises the likelihood of the data's actions (with SAC's
-        entropy term), while the critics and the entropy coefficient train as usual; 0 (default) for none
+        entropy term), while the critics and the entropy coefficient train as usual; logged as
+        ``train/bc_warmup_nll``. It counts the model's updates over its whole life (a loaded model past it does not
+        warm up again); rollouts and model updates run during it as usual; 0 (default) for none
     :param uncertainty_penalty: MAPLE/MOPO reward penalty coefficient (0 for MoDAP, 0.25 for MAPLE's D4RL default)
     :param uncertainty_normalization: ``"data"`` divides the penalty's uncertainty by its mean over the dataset's
         transitions, measured at each rollout (Neubay's normalisation): ``uncertainty_penalty`` is then the reward
         taken off at the data's own uncertainty, the same on every env; ``None`` (default): the raw std norm
-        (MOPO's, MAPLE's)
+        (MOPO's, MAPLE's). It acts through the penalty: with ``uncertainty_penalty=0`` it changes nothing
     :param rollout_uncertainty_quantile: stop each model rollout at its first step whose uncertainty exceeds this
         quantile of the dataset's (1.0: its maximum; TATU's and Neubay's truncation), measured at each rollout; that
         step and the later ones leave the segment; ``None`` (default): rollouts run their full horizon
@@ -126,13 +128,18 @@ class MoDAP(OfflineAlgorithm):
         ``rollout(policy, starts) -> (segments, stats)`` (:class:`~sb3_modap.common.rollout.RolloutSource`), given
         ``rollout_batch_size`` start states of the real data; ``None`` (default) rolls out in the elite models
         (:func:`~sb3_modap.common.rollout.model_rollout` with the settings above). A stand-in (the true simulator, for a
-        diagnostic) changes nothing else of the training. Not saved: pass it to ``load`` again
+        diagnostic) changes nothing else of the training; the rollout settings (``rollout_horizon``, the penalty, its
+        normalisation and the cut-off) are then the source's to apply. Not saved: pass it to ``load`` again
     :param _init_setup_model: whether to build the networks at creation
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpGruPolicy": MlpGruPolicy}
-    # Settings added after 0.1.0, for an object restored without __init__ whose state predates them. SB3's load
-    # runs __init__ before it sets the saved attributes, so a zip that lacks one gets the constructor's default.
+    # Settings added after 0.1.0, at the value that reproduces a zip saved before each existed: load sets it when the
+    # zip lacks it (SB3's load would give the constructor's default, which may be another algorithm: fidelity_coef)
+    _settings_added_later = (
+        "rollout_horizon", "fidelity_coef", "actor_bc_coef", "diversity_starts", "uncertainty_normalization",
+        "rollout_uncertainty_quantile", "bc_warmup_steps", "diversity_probe",
+    )  # fmt: skip
     rollout_horizon: int | None = None
     fidelity_coef: float = 0.0
     actor_bc_coef: float = 0.0
@@ -351,9 +358,8 @@ class MoDAP(OfflineAlgorithm):
         # penalised rewards go below the data's: no lower bound then, or it would undo the penalty
         q_low = self.dynamics.reward_low.clamp(max=0.0) / (1.0 - self.gamma) if self.uncertainty_penalty == 0 else -th.inf
         q_high = self.dynamics.reward_high.clamp(min=0.0) / (1.0 - self.gamma)
-        stats: dict[str, list[th.Tensor]] = {
-            "actor_loss": [], "critic_loss": [], "ent_coef": [], "ent_coef_loss": [], "actor_bc_loss": []
-        }  # fmt: skip
+        names = ("actor_loss", "critic_loss", "ent_coef", "ent_coef_loss", "actor_bc_loss", "bc_warmup_nll")
+        stats: dict[str, list[th.Tensor]] = {name: [] for name in names}
         actor_bc_coef = self.actor_bc_coef
         for _ in range(gradient_steps):
             n_real = self._n_real(batch_size)
@@ -392,6 +398,7 @@ class MoDAP(OfflineAlgorithm):
                 # the warm start: every segment is real, the actor imitates the data's actions
                 data_log_prob = self.actor.log_likelihood(obs, actor_latent[:, :-1], batch.actions)
                 actor_loss = masked_mean(ent_coef * log_prob - data_log_prob, mask)
+                stats["bc_warmup_nll"].append(-masked_mean(data_log_prob, mask).detach())
             else:
                 q_pi = self.critic(obs, critic_latent[:, :-1].detach(), actions_pi).min(dim=0).values
                 actor_loss = masked_mean(ent_coef * log_prob - q_pi, mask)
@@ -471,7 +478,8 @@ class MoDAP(OfflineAlgorithm):
         """The penalty's divisor (``uncertainty_normalization``), the rollouts' cut-off
         (``rollout_uncertainty_quantile``) and the dataset's mean uncertainty, from the current elites (``1.0, None,
         None`` without either setting)."""
-        normalization, quantile = self.uncertainty_normalization, self.rollout_uncertainty_quantile
+        # load(path, rollout_uncertainty_quantile=...) (rl_zoo3's -i) sets the attributes without the constructor's check
+        normalization, quantile = check_uncertainty_settings(self.uncertainty_normalization, self.rollout_uncertainty_quantile)
         if normalization is None and quantile is None:
             return 1.0, None, None
         uncertainty = self._data_uncertainty()

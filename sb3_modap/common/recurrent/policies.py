@@ -13,6 +13,9 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import Actor
 from torch import nn
 
+# how far inside [-1, 1] the data's actions are clipped before their likelihood (atanh(1 - 1e-3) = 3.8)
+SATURATION_MARGIN = 1e-3
+
 
 class GruEncoder(nn.Module):
     """
@@ -84,6 +87,9 @@ class RecurrentActor(nn.Module):
         """
         Log-probability of given squashed actions (the data's, in ``[-1, 1]``) under the actor's tanh-Gaussian.
 
+        The actions are first clipped to ``±(1 - 1e-3)``: at a saturated action (common in data of a SAC behaviour
+        policy) the inverse tanh is unbounded, and its likelihood would pull the mean and the std without limit.
+
         :param observations: ``(*batch, obs_dim)``
         :param latent: ``(*batch, hidden_size)``, the history encodings
         :param actions: ``(*batch, action_dim)``
@@ -92,7 +98,8 @@ class RecurrentActor(nn.Module):
         flat = th.cat([observations.reshape(-1, observations.shape[-1]), latent.reshape(-1, latent.shape[-1])], dim=-1)
         mean_actions, log_std, kwargs = self.actor.get_action_dist_params(flat)
         distribution = self.actor.action_dist.proba_distribution(mean_actions, log_std, **kwargs)
-        return distribution.log_prob(actions.reshape(-1, actions.shape[-1])).reshape(observations.shape[:-1])
+        inside = actions.reshape(-1, actions.shape[-1]).clamp(-1.0 + SATURATION_MARGIN, 1.0 - SATURATION_MARGIN)
+        return distribution.log_prob(inside).reshape(observations.shape[:-1])
 
     def act(self, observations: th.Tensor, latent: th.Tensor, deterministic: bool = False) -> th.Tensor:
         return self.actor(th.cat([observations, latent], dim=-1), deterministic=deterministic)
