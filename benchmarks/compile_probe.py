@@ -4,7 +4,7 @@ The actor, critic and target critic of one model are compiled in place (``nn.Mod
 so save/load stay unchanged); the update rate is measured before and after, at the CPU protocol's policy sizes
 (128x128, GRU 64, batch 128 segments x k = 5) on a Hopper-v5 dataset. Writes ``results/compile_probe.{md,json}``::
 
-    OMP_NUM_THREADS=1 python benchmarks/compile_probe.py --dataset local/hopper/medium-v0 [--device cuda]
+    OMP_NUM_THREADS=1 python benchmarks/compile_probe.py --dataset local/hopper/medium-v0 [--device cuda] [--allow-rnn]
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import torch as th
+import torch._dynamo as dynamo
 from stable_baselines3.common.logger import configure
 
 from sb3_modap import MoDAP
@@ -41,7 +42,12 @@ def main() -> None:
     parser.add_argument("--dataset", default="local/hopper/medium-v0")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--calls", type=int, default=40)
+    parser.add_argument(
+        "--allow-rnn", action="store_true", help="let dynamo trace the GRUs (torch._dynamo.config.allow_rnn) instead of "
+        "breaking the graph at each",
+    )  # fmt: skip
     args = parser.parse_args()
+    dynamo.config.allow_rnn = args.allow_rnn
     th.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     model = MoDAP(
         "MlpGruPolicy", None, dataset=args.dataset, batch_size=128, rollout_batch_size=500, seed=0, device=args.device,
@@ -62,7 +68,7 @@ def main() -> None:
     compiled = updates_per_second(model, args.calls)
     result = dict(
         device=str(model.device), threads=th.get_num_threads(), torch=th.__version__, eager_updates_per_s=eager,
-        compiled_updates_per_s=compiled, ratio=compiled / eager, compile_s=compile_s,
+        compiled_updates_per_s=compiled, ratio=compiled / eager, compile_s=compile_s, allow_rnn=args.allow_rnn,
         load_average=[load_before, os.getloadavg()[0]],
     )  # fmt: skip
     table = (
@@ -73,7 +79,7 @@ def main() -> None:
         f"| compilation and first update | {compile_s:.0f} s |\n"
     )
     print(table)
-    suffix = "_cuda" if model.device.type == "cuda" else ""
+    suffix = ("_cuda" if model.device.type == "cuda" else "") + ("_allow_rnn" if args.allow_rnn else "")
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / f"compile_probe{suffix}.md").write_text(table)
     (RESULTS / f"compile_probe{suffix}.json").write_text(json.dumps(result, indent=2))
