@@ -41,7 +41,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", default="local/hopper/medium-v0")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--calls", type=int, default=40)
+    parser.add_argument("--calls", type=int, default=40, help="SAC updates per timing")
+    parser.add_argument("--rounds", type=int, default=6, help="alternated eager / compiled rounds")
     parser.add_argument(
         "--allow-rnn", action="store_true", help="let dynamo trace the GRUs (torch._dynamo.config.allow_rnn) instead of "
         "breaking the graph at each",
@@ -59,23 +60,41 @@ def main() -> None:
     model.dynamics.set_holdout_errors(data, np.arange(min(1000, data.n_transitions)))
     model._generate_rollouts()
     load_before = os.getloadavg()[0]
-    eager = updates_per_second(model, args.calls)
+    modules = (model.policy.actor, model.policy.critic, model.policy.critic_target)
     start = time.perf_counter()
-    for module in (model.policy.actor, model.policy.critic, model.policy.critic_target):
+    for module in modules:
         module.compile()
     model.train(gradient_steps=1, batch_size=model.batch_size)
     compile_s = time.perf_counter() - start
-    compiled = updates_per_second(model, args.calls)
+    compiled_calls = [module._compiled_call_impl for module in modules]
+
+    def set_compiled(on: bool) -> None:
+        for module, call in zip(modules, compiled_calls, strict=True):
+            module._compiled_call_impl = call if on else None  # nn.Module.compile's switch
+
+    # alternated rounds (eager, compiled, compiled, eager, ...): a load that drifts shows as disagreeing rounds
+    rounds: list[tuple[float, float]] = []
+    for index in range(args.rounds):
+        order = (False, True) if index % 2 == 0 else (True, False)
+        rates = {}
+        for on in order:
+            set_compiled(on)
+            rates[on] = updates_per_second(model, args.calls)
+        rounds.append((rates[False], rates[True]))
+    ratios = sorted(c / e for e, c in rounds)
+    eager, compiled = float(np.median([e for e, _ in rounds])), float(np.median([c for _, c in rounds]))
     result = dict(
         device=str(model.device), threads=th.get_num_threads(), torch=th.__version__, eager_updates_per_s=eager,
-        compiled_updates_per_s=compiled, ratio=compiled / eager, compile_s=compile_s, allow_rnn=args.allow_rnn,
-        load_average=[load_before, os.getloadavg()[0]],
+        compiled_updates_per_s=compiled, ratio=float(np.median(ratios)), round_ratios=ratios, compile_s=compile_s,
+        allow_rnn=args.allow_rnn, load_average=[load_before, os.getloadavg()[0]],
     )  # fmt: skip
     table = (
         f"Device {result['device']}, {result['threads']} thread(s), torch {th.__version__}, load average "
         f"{load_before:.2f} / {os.getloadavg()[0]:.2f} (before / after); {args.calls} SAC updates each, same process.\n\n"
         "| SAC update | updates/s |\n| --- | ---: |\n"
-        f"| eager | {eager:.1f} |\n| compiled (actor, critic, target) | {compiled:.1f} ({compiled / eager:.2f}x) |\n"
+        f"| eager | {eager:.1f} |\n| compiled (actor, critic, target) | {compiled:.1f} |\n"
+        f"| compiled / eager, median of {args.rounds} alternated rounds (all rounds) | {result['ratio']:.2f}x "
+        f"({', '.join(f'{r:.2f}' for r in ratios)}) |\n"
         f"| compilation and first update | {compile_s:.0f} s |\n"
     )
     print(table)
