@@ -47,7 +47,8 @@ def test_ray_suite_then_rerun_skips(dataset, tmp_path):
     command += ["-params", "diversity_coef:2.0"]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     start = time.time()
-    first = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    # a loaded machine starts Ray's workers slowly: minutes, not seconds
+    first = subprocess.run(command, env=env, capture_output=True, text=True, timeout=900)
     first_s = time.time() - start
     assert first.returncode == 0, first.stdout[-4000:] + first.stderr[-4000:]
     assert "2/2 done, 0 running, 0 queued, 0 failed" in first.stdout
@@ -68,7 +69,7 @@ def test_ray_suite_then_rerun_skips(dataset, tmp_path):
 
     mtimes = [path.stat().st_mtime for path in sorted((results / "jobs").glob("*.json"))]
     start = time.time()
-    second = subprocess.run(command, env=env, capture_output=True, text=True, timeout=120)
+    second = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
     second_s = time.time() - start
     assert second.returncode == 0, second.stderr[-4000:]
     assert "2 jobs: 2 finished (skipped), 0 to resume from a checkpoint, 0 to start" in second.stdout

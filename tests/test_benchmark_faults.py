@@ -141,7 +141,7 @@ def test_cluster_killed_worker_and_lost_node(dataset, reference, cluster, tmp_pa
     def one_mid_run() -> dict:
         # a job that has checkpointed and has steps left: killing it must cost a resume
         progress = job_progress(results)
-        return {job: p for job, p in progress.items() if EVAL_FREQ <= p["step"] <= STEPS - 2 * EVAL_FREQ}
+        return {job: p for job, p in progress.items() if EVAL_FREQ <= p.get("checkpointed_step", 0) <= STEPS - 2 * EVAL_FREQ}
 
     killed_job, killed = next(iter(wait_for(one_mid_run, process).items()))
     os.kill(killed["pid"], signal.SIGKILL)

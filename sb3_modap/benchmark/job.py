@@ -400,16 +400,18 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
         )  # fmt: skip
         elapsed = time.time() - learn_start - callback.eval_s
         rate = (step - first_step) / elapsed if step > first_step and elapsed > 0 else None
-        write_json(
-            os.path.join(spec.checkpoint_dir, JOB_PROGRESS_FILE),
-            {"step": step, "steps": spec.steps, "mean_return": mean, "normalized_score": curve[-1]["normalized_score"],
-             "updates_per_s": rate, "eta_s": None if rate is None else (spec.steps - step) / rate, "updated": time.time(),
-             "pid": os.getpid(), "host": socket.gethostname(), "attempt": state["attempts"]},
-        )  # fmt: skip
         nonlocal last_checkpoint
         if step > 0 and (step - last_checkpoint >= spec.checkpoint_every or step >= spec.steps):
             checkpoint()
             last_checkpoint = step
+        # after the checkpoint: a step the progress file names is one a resumed attempt starts from (or after)
+        write_json(
+            os.path.join(spec.checkpoint_dir, JOB_PROGRESS_FILE),
+            {"step": step, "steps": spec.steps, "mean_return": mean, "normalized_score": curve[-1]["normalized_score"],
+             "updates_per_s": rate, "eta_s": None if rate is None else (spec.steps - step) / rate, "updated": time.time(),
+             "pid": os.getpid(), "host": socket.gethostname(), "attempt": state["attempts"],
+             "checkpointed_step": last_checkpoint},
+        )  # fmt: skip
 
     callback = BenchmarkEvalCallback(
         eval_env, spec.eval_freq, spec.eval_episodes, spec.checkpoint_dir, on_evaluation, seed=spec.seed
