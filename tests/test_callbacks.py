@@ -98,3 +98,30 @@ def test_normalized_scores_stored_with_each_evaluation(dataset, tmp_path):
         assert file["results"].shape == file["normalized_results"].shape == (2, 2)
         np.testing.assert_allclose(file["normalized_results"], model.normalized_score(file["results"]))
         assert file["timesteps"].tolist() == [20, 40]
+
+
+def test_learn_with_a_progress_bar_and_callbacks():
+    """``learn(progress_bar=True)`` with a user callback: every callback is initialised once and called per step."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from sb3_modap import MoDAP
+
+    class Counting(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.inits, self.steps = 0, 0
+
+        def _init_callback(self) -> None:
+            self.inits += 1
+
+        def _on_step(self) -> bool:
+            self.steps += 1
+            return True
+
+    model = MoDAP(
+        "MlpGruPolicy", "Pendulum-v1", n_models=2, n_init_models=3, rollout_batch_size=64, rollout_freq=8, batch_size=16,
+        policy_kwargs=dict(net_arch=[16], gru_hidden_size=8), dynamics_kwargs=dict(net_arch=[16], max_epochs=1), seed=0,
+    )  # fmt: skip
+    counting = Counting()
+    model.learn(16, callback=[counting], progress_bar=True)
+    assert (counting.inits, counting.steps, model.num_timesteps) == (1, 16, 16)

@@ -16,7 +16,7 @@ import minari
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common import utils
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ProgressBarCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback, ProgressBarCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
@@ -411,12 +411,14 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
             self._logger = utils.configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
         if not isinstance(self._logger, NormalizedScoreLogger):
             self._logger = NormalizedScoreLogger(self._logger, self.normalized_score)
-        callback = self._init_callback(callback, progress_bar=False)
+        # SB3's _init_callback, with a progress bar over gradient steps instead of SB3's over env steps
+        if isinstance(callback, list):
+            callback = CallbackList(callback)
+        if not isinstance(callback, BaseCallback):
+            callback = ConvertCallback(callback)
         if progress_bar:
-            # initialised alone: the user's callbacks are initialised once
-            bar = GradientStepProgressBar()
-            bar.init_callback(self)
-            callback = CallbackList([callback, bar])
+            callback = CallbackList([callback, GradientStepProgressBar()])
+        callback.init_callback(self)  # once, the list and every callback in it
         return total_timesteps, callback
 
     def record_on_device(self, key: str, value: th.Tensor) -> None:
