@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
 import subprocess
@@ -20,7 +21,7 @@ from sb3_modap import MoDAP
 from sb3_modap.benchmark import build_suite, parse_sweep, run_suite, write_reports
 from sb3_modap.benchmark.__main__ import main
 from sb3_modap.benchmark.job import saves_model_buffer
-from sb3_modap.benchmark.report import dataset_scores
+from sb3_modap.benchmark.report import data_level_rows, dataset_scores
 from sb3_modap.common.data import load_offline_data
 from sb3_modap.common.dynamics import DynamicsEnsemble
 
@@ -219,6 +220,20 @@ def test_build_suite_grid_and_ensembles(tmp_path):
     assert longer[0].job_id == build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path))[0][0].job_id
 
 
+def test_protocols_keep_the_papers_algorithm_whatever_the_defaults(tmp_path):
+    """MoDAP's defaults are the setting measured on D4RL-quality data; the paper and cpu presets write the paper's
+    algorithm out (no actor BC term, real ratio 0.05), so that a change of default moves no preset."""
+    defaults = inspect.signature(MoDAP).parameters
+    assert (defaults["actor_bc_coef"].default, defaults["real_ratio"].default) == (0.4, 0.5)
+    for protocol in ("paper", "cpu"):
+        (job,), _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), protocol=protocol)
+        assert (job.kwargs["actor_bc_coef"], job.kwargs["real_ratio"]) == (0.0, 0.05), protocol
+    (job,), _ = build_suite(
+        ["a/b/c-v0"], ["mi"], [0], str(tmp_path), protocol="cpu", params={"actor_bc_coef": 0.4, "real_ratio": 0.5}
+    )
+    assert (job.kwargs["actor_bc_coef"], job.kwargs["real_ratio"]) == (0.4, 0.5)
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [
@@ -280,7 +295,25 @@ def test_reports(tmp_path):
     assert not (tmp_path / "sweep.png").exists()
     # with the behaviour data's level: a line under the table (and a dashed line in the curves)
     write_reports(results, str(tmp_path), {"d/x/medium-v0": 14.25})
-    assert "The behaviour data (mean episode return, normalised): `d/x/medium-v0` 14.2." in (tmp_path / "table.md").read_text()
+    table = (tmp_path / "table.md").read_text()
+    assert "The behaviour data (mean episode return, normalised): `d/x/medium-v0` 14.2." in table
+    # reaching and holding it: MoDAP's seeds reach 14.25 at step 20 and 10; none holds it over 3 evaluations (0 is first)
+    assert "| `d/x/medium-v0` (14.2) |  | MoDAP (mi) | 20 | 20 / 10 | 0 of 2 | 21.7 |" in table
+
+
+def test_data_level_rows():
+    results = [
+        fake_result("mi", 0, [0.0, 50.0, 45.0, 60.0]),  # reaches 50 at 10, holds (45 >= 0.8 * 50)
+        fake_result("mi", 1, [0.0, 30.0, 39.0, 70.0]),  # reaches at 30; 30 < 40 breaks the hold
+        fake_result("maple", 0, [0.0, 10.0, 20.0, 30.0]),  # never reaches
+    ]
+    rows = {row["method"]: row for row in data_level_rows(results, {"d/x/medium-v0": 50.0})}
+    assert rows["mi"]["reached_at"] == [10, 30] and rows["mi"]["held"] == [True, False]
+    assert rows["mi"]["last_mean"] == pytest.approx((155 / 3 + 139 / 3) / 2)
+    assert rows["maple"]["reached_at"] == [None] and rows["maple"]["held"] == [False] and rows["mi"]["steps"] == [30, 30]
+    # a level at or below 0 asks for no fraction of it; a dataset without a level is left out
+    assert data_level_rows(results[2:], {"d/x/medium-v0": -5.0})[0]["held"] == [True]
+    assert data_level_rows(results, {"other/x/medium-v0": 50.0}) == []
 
 
 def test_dataset_scores():

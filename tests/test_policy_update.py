@@ -93,7 +93,7 @@ def _bc_error(model: MoDAP) -> float:
 
 
 def test_actor_bc_term_pulls_the_actor_to_the_data():
-    """With ``actor_bc_coef`` the actor's mean action moves to the data's; 0 (default) is plain SAC."""
+    """With ``actor_bc_coef`` the actor's mean action moves to the data's; 0 is plain SAC."""
     models = {}
     for coef in (0.0, 5.0):
         models[coef] = MoDAP(
@@ -130,13 +130,13 @@ def test_log_likelihood_of_saturated_data_actions_is_bounded():
 
 
 def test_bc_warm_start_imitates_on_real_minibatches_then_hands_over():
-    """``bc_warmup_steps``: all-real minibatches and a likelihood-trained actor, closer to the data than plain SAC's
-    after as many steps; afterwards the minibatches mix in model segments again."""
+    """``bc_warmup_steps``: all-real minibatches and a likelihood-trained actor, closer to the data than plain SAC's (no
+    actor BC term) after as many steps; afterwards the minibatches mix in model segments again."""
     models, imitated_at = {}, []
     for warmup in (0, 200):
         models[warmup] = MoDAP(
             "MlpGruPolicy", "Pendulum-v1", seed=0, device="cpu", diversity_regularizer=None, bc_warmup_steps=warmup,
-            learning_rate=1e-3, **TINY, policy_kwargs=dict(net_arch=[32], gru_hidden_size=8),
+            actor_bc_coef=0.0, learning_rate=1e-3, **TINY, policy_kwargs=dict(net_arch=[32], gru_hidden_size=8),
         )  # fmt: skip
         model, likelihood = models[warmup], models[warmup].actor.log_likelihood
 

@@ -76,6 +76,66 @@ def _curve_tables(results: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def data_level_rows(
+    results: list[dict[str, Any]], data_scores: dict[str, float], hold_fraction: float = 0.8, last_n: int = 3
+) -> list[dict[str, Any]]:
+    """
+    Each (dataset, sweep point, method) against its behaviour data: the first step at which each seed's curve reached
+    the data's normalised return, whether its last ``last_n`` evaluations all stay at ``hold_fraction`` of it or above,
+    and the mean of those evaluations over the seeds (for a data level at or below 0, no fraction of it is asked).
+
+    :param results: the job results
+    :param data_scores: the behaviour data's normalised return per dataset (:func:`dataset_scores`)
+    :param hold_fraction: the fraction of the data's level that the last evaluations must keep
+    :param last_n: how many of the last evaluations count
+    :return: one dict per group: ``dataset``, ``point``, ``method``, ``data``, ``steps``, ``reached_at`` (a step or
+        ``None`` per seed), ``held`` (per seed), ``last_mean`` (the mean over seeds of each seed's last-``last_n`` mean)
+    """
+    rows = []
+    for (dataset, point, method), group in _groups(results).items():
+        if dataset not in data_scores or not _has_scores(group):
+            continue
+        level = data_scores[dataset]
+        reached_at, held, last_means, steps = [], [], [], []
+        for result in sorted(group, key=lambda r: r.get("seed", 0)):
+            curve = sorted(result["curve"], key=lambda p: p["step"])
+            scores = [_score(p) for p in curve]
+            reached_at.append(next((p["step"] for p, score in zip(curve, scores) if score >= level), None))
+            last = scores[-last_n:]
+            held.append(len(last) == last_n and min(last) >= hold_fraction * max(level, 0.0))
+            last_means.append(float(np.mean(last)))
+            steps.append(curve[-1]["step"])
+        rows.append(dict(
+            dataset=dataset, point=point, method=method, data=level, steps=steps, reached_at=reached_at, held=held,
+            last_mean=float(np.mean(last_means)),
+        ))  # fmt: skip
+    return rows
+
+
+def _data_level_table(results: list[dict[str, Any]], data_scores: dict[str, float]) -> list[str]:
+    rows = data_level_rows(results, data_scores)
+    if not rows:
+        return []
+    lines = [
+        "",
+        "Against the behaviour data: the step at which each seed first reached the data's level (-: not yet), "
+        "whether its last 3 evaluations all stayed at 80% of it or above, and their mean over the seeds:",
+        "",
+    ]
+    lines += ["| dataset (data) | sweep point | method | steps | reached at | held | last-3 mean |",
+              "| --- | --- | --- | --- | --- | --- | ---: |"]  # fmt: skip
+    for row in rows:
+        reached = " / ".join("-" if step is None else str(step) for step in row["reached_at"])
+        held = f"{sum(row['held'])} of {len(row['held'])}"
+        steps = "/".join(map(str, sorted(set(row["steps"]))))
+        label = METHOD_LABELS.get(row["method"], row["method"])
+        lines.append(
+            f"| `{row['dataset']}` ({row['data']:.1f}) | {row['point']} | {label} | {steps} | {reached} | {held} | "
+            f"{row['last_mean']:.1f} |"
+        )
+    return lines
+
+
 def write_table(results: list[dict[str, Any]], path: str, data_scores: dict[str, float] | None = None) -> str:
     """
     ``table.md``: the final normalised score, mean ± std over seeds (population std), per dataset, sweep point and
@@ -104,6 +164,7 @@ def write_table(results: list[dict[str, Any]], path: str, data_scores: dict[str,
         lines.append(f"| {' | '.join(cells)} |")
     lines += _curve_tables(results)
     if data_scores:
+        lines += _data_level_table(results, data_scores)
         lines += ["", "The behaviour data (mean episode return, normalised): " + ", ".join(
             f"`{dataset}` {score:.1f}" for dataset, score in data_scores.items()
         ) + "."]  # fmt: skip

@@ -69,7 +69,9 @@ class MoDAP(OfflineAlgorithm):
     :param rollout_batch_size: start states per rollout
     :param rollout_freq: policy gradient steps per iteration (a rollout starts each iteration)
     :param model_retain_iterations: the model buffer holds the segments of this many iterations
-    :param real_ratio: fraction of real-data segments in each minibatch
+    :param real_ratio: fraction of real-data segments in each minibatch (MAPLE's and the paper's 0.05 leaves the critics
+        to bootstrap almost only from model states; the default, 0.5, is the one measured on D4RL-quality data,
+        ``docs/results.md``)
     :param hidden_refresh_freq: recompute the GRU states of the real data every this many iterations
     :param diversity_regularizer: ``"mi"`` (MoDAP), ``None`` (frozen models, MAPLE-style) or a ``DiversityRegularizer``.
         The MI loss scores every elite on every elite's rollouts: its cost grows as
@@ -92,7 +94,8 @@ class MoDAP(OfflineAlgorithm):
     :param actor_bc_coef: weight of a behaviour-cloning term in the actor's loss (TD3+BC's, in SAC form): the mean
         squared distance of the actor's mean action to the data's action (squashed units) on the minibatch's real
         segments, times the minibatch's mean ``|Q|`` (so that the weight does not depend on the reward scale);
-        ``1 / alpha`` is TD3+BC's ``alpha`` (0.4 for its 2.5); 0 (default) for none
+        ``1 / alpha`` is TD3+BC's ``alpha`` (the default, 0.4, for its 2.5: the setting measured on D4RL-quality
+        data); 0 for none (the paper's MoDAP)
     :param bc_warmup_steps: gradient steps of a behaviour-cloning warm start (CQL's policy warm-up): their
         minibatches are all real segments and the actor maximises the likelihood of the data's actions (with SAC's
         entropy term), while the critics and the entropy coefficient train as usual; logged as
@@ -173,7 +176,7 @@ class MoDAP(OfflineAlgorithm):
         rollout_batch_size: int = 50_000,
         rollout_freq: int = 1000,
         model_retain_iterations: int = 5,
-        real_ratio: float = 0.05,
+        real_ratio: float = 0.5,
         hidden_refresh_freq: int = 4,
         diversity_regularizer: str | DiversityRegularizer | None = "mi",
         diversity_coef: float = 1.5,
@@ -182,7 +185,7 @@ class MoDAP(OfflineAlgorithm):
         diversity_starts: str = "data",
         model_update_steps: int = 50,
         dynamics_batch_size: int = 256,
-        actor_bc_coef: float = 0.0,
+        actor_bc_coef: float = 0.4,
         bc_warmup_steps: int = 0,
         uncertainty_penalty: float = 0.0,
         uncertainty_normalization: str | None = None,

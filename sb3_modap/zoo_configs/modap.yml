@@ -4,6 +4,8 @@
 # `normalize` must stay False: the datasets hold raw observations.
 
 # The embedded default: a small dataset shipped with sb3-modap; small, fast settings (a few minutes on 2 CPU cores).
+# The paper's algorithm (real_ratio 0.05, no actor BC term): on this easy-to-model set it scores 86-91 normalised at
+# 4k updates against 50-53 with MoDAP's D4RL defaults (data: 41.7; docs/results.md).
 Pendulum-v1:
   n_timesteps: 5000
   policy: MlpGruPolicy
@@ -17,6 +19,7 @@ Pendulum-v1:
   rollout_batch_size: 2000
   rollout_freq: 250
   real_ratio: 0.05
+  actor_bc_coef: 0.0
   diversity_regularizer: mi
   diversity_coef: 1.5
   diversity_batch_size: 256
@@ -28,9 +31,12 @@ Pendulum-v1:
     net_arch: [64, 64]
     max_epochs: 30
 
-# D4RL-style Minari datasets, with the paper's settings (5 of 7 models, k = 5, real ratio 0.05). The entries of the
-# other Gymnasium MuJoCo envs with a Minari mujoco/<env>/medium-v0 dataset reuse HalfCheetah's (<<: *d4rl) and change
-# the dataset; the paper has no results on those envs, so their settings are a starting point, not tuned ones.
+# D4RL-style Minari datasets: the paper's sizes (5 of 7 models, k = 5, 256x256 policy, 4x200 models) with the setting
+# measured to learn on D4RL-quality data (docs/results.md): half of each minibatch real (real_ratio 0.5) and the
+# actor's behaviour-cloning term (actor_bc_coef 0.4, TD3+BC's alpha 2.5). The paper's own algorithm:
+#   -params real_ratio:0.05 actor_bc_coef:0.0
+# The entries of the other Gymnasium MuJoCo envs with a Minari mujoco/<env>/medium-v0 dataset reuse HalfCheetah's
+# (<<: *d4rl) and change the dataset; the paper has no results on those envs, so their settings are a starting point.
 # Hopper rolls each start out 50 steps, cut into k = 5 segments (the same model steps: 5,000 x 50 = 50,000 x 5): with
 # 5-step rollouts from the data's states its policy falls after 50-90 steps (benchmarks/results/learning_diagnostics/REPORT.md).
 Hopper-v5:
@@ -48,7 +54,8 @@ Hopper-v5:
   rollout_horizon: 50
   rollout_batch_size: 5000
   rollout_freq: 1000
-  real_ratio: 0.05
+  real_ratio: 0.5
+  actor_bc_coef: 0.4
   diversity_regularizer: mi
   diversity_coef: 1.5
   model_update_steps: 50
@@ -73,7 +80,8 @@ HalfCheetah-v5: &d4rl
   rollout_length: 5
   rollout_batch_size: 50000
   rollout_freq: 1000
-  real_ratio: 0.05
+  real_ratio: 0.5
+  actor_bc_coef: 0.4
   diversity_regularizer: mi
   diversity_coef: 1.5
   model_update_steps: 50
@@ -98,7 +106,8 @@ Walker2d-v5:
   rollout_length: 5
   rollout_batch_size: 50000
   rollout_freq: 1000
-  real_ratio: 0.05
+  real_ratio: 0.5
+  actor_bc_coef: 0.4
   diversity_regularizer: mi
   diversity_coef: 1.5
   model_update_steps: 50

@@ -4,7 +4,9 @@
 # D4RL-style recipe writes, e.g. for Hopper:
 #   python -m sb3_modap.collect --recipe d4rl --env Hopper-v5 --dataset-id local/hopper --datasets medium --n-trajectories 100
 # (local/hopper/medium-100traj-v0; switch with -params dataset:"'local/hopper/medium-10traj-v0'").
-# n_timesteps counts policy gradient steps. `normalize` must stay False: the datasets hold raw observations.
+# The paper's algorithm as it ran there (real_ratio 0.05, no actor BC term), not the D4RL entries' measured setting
+# (modap.yml): nothing is measured here on low data. n_timesteps counts policy gradient steps. `normalize` must stay
+# False: the datasets hold raw observations.
 
 # A quick try of the 10-of-15 setting on the embedded dataset (a few minutes on 2 CPU cores).
 Pendulum-v1:
@@ -20,6 +22,7 @@ Pendulum-v1:
   rollout_batch_size: 2000
   rollout_freq: 250
   real_ratio: 0.05
+  actor_bc_coef: 0.0
   diversity_regularizer: mi
   diversity_coef: 1.5
   diversity_batch_size: 256
@@ -47,6 +50,7 @@ Hopper-v5:
   rollout_batch_size: 50000
   rollout_freq: 1000
   real_ratio: 0.05
+  actor_bc_coef: 0.0
   diversity_regularizer: mi
   diversity_coef: 1.5
   model_update_steps: 50
@@ -72,6 +76,7 @@ HalfCheetah-v5:
   rollout_batch_size: 50000
   rollout_freq: 1000
   real_ratio: 0.05
+  actor_bc_coef: 0.0
   diversity_regularizer: mi
   diversity_coef: 1.5
   model_update_steps: 50
@@ -97,6 +102,7 @@ Walker2d-v5:
   rollout_batch_size: 50000
   rollout_freq: 1000
   real_ratio: 0.05
+  actor_bc_coef: 0.0
   diversity_regularizer: mi
   diversity_coef: 1.5
   model_update_steps: 50

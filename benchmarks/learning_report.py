@@ -1,0 +1,112 @@
+"""The learning criteria of a set of suite jobs, from their result files: reaching and holding the behaviour data's level.
+
+Reads the job JSONs (``<results>/jobs/*.json`` of a suite folder, or a folder of copied job JSONs such as
+``benchmarks/results/learning/d4rl-real-ratio/``) and writes a markdown report: per dataset, sweep point and method,
+the step at which each seed first reached the data's normalised return, whether its last 3 evaluations all stayed at
+80% of it or above, and their mean over the seeds; MoDAP against MAPLE-mode by that mean; each seed's curve every
+``--every`` steps. Only finished jobs count (a job still running toward a longer ``--steps`` is left out)::
+
+    python benchmarks/learning_report.py benchmarks/results/learning/d4rl-real-ratio --point real_ratio=0.5 \\
+        --output benchmarks/results/learning/d4rl-real-ratio/REPORT.md
+
+The data's levels come from the datasets on this machine (``dataset_scores``), or from ``--data-level id=score``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+from collections import defaultdict
+
+from sb3_modap.benchmark.job import read_json
+from sb3_modap.benchmark.report import data_level_rows, dataset_scores
+from sb3_modap.benchmark.spec import METHOD_LABELS
+from sb3_modap.common.save_util import atomic_path
+
+
+def load_results(folders: list[str], point: str | None) -> list[dict]:
+    results = {}
+    for folder in folders:
+        pattern = (
+            os.path.join(folder, "jobs", "*.json")
+            if os.path.isdir(os.path.join(folder, "jobs"))
+            else os.path.join(folder, "*.json")
+        )
+        for path in sorted(glob.glob(pattern)):
+            result = read_json(path)
+            if not result or result.get("status") != "done" or "curve" not in result:
+                continue
+            label = ",".join(f"{key}={value}" for key, value in (result.get("point") or {}).items())
+            if point is None or label == point:
+                results[result["job_id"]] = result  # a job copied into several folders counts once
+    return list(results.values())
+
+
+def report(results: list[dict], data_scores: dict[str, float], every: int) -> str:
+    rows = data_level_rows(results, data_scores)
+    lines = [
+        "| dataset (data) | method | seeds | steps | reached at | held | last-3 mean |",
+        "| --- | --- | ---: | --- | --- | --- | ---: |",
+    ]
+    for row in rows:
+        reached = " / ".join("-" if step is None else f"{step / 1000:g}k" for step in row["reached_at"])
+        lines.append(
+            f"| `{row['dataset']}` ({row['data']:.1f}) | {METHOD_LABELS.get(row['method'], row['method'])} | "
+            f"{len(row['held'])} | {'/'.join(str(s) for s in sorted(set(row['steps'])))} | {reached} | "
+            f"{sum(row['held'])} of {len(row['held'])} | {row['last_mean']:.1f} |"
+        )
+    by_dataset: dict[str, dict[str, float]] = defaultdict(dict)
+    for row in rows:
+        by_dataset[row["dataset"]][row["method"]] = row["last_mean"]
+    pairs = {dataset: means for dataset, means in by_dataset.items() if {"mi", "maple"} <= set(means)}
+    if pairs:
+        ahead = sum(means["mi"] >= means["maple"] for means in pairs.values())
+        lines += [
+            "",
+            f"MoDAP against MAPLE-mode by the last-3 mean: ahead or level on {ahead} of {len(pairs)} datasets ("
+            + "; ".join(f"`{d}` {m['mi']:.1f} against {m['maple']:.1f}" for d, m in pairs.items())
+            + ").",
+        ]
+    lines += ["", f"Each seed's normalised score every {every:,} updates:", ""]
+    for dataset in sorted({r["dataset"] for r in results}):
+        group = sorted((r for r in results if r["dataset"] == dataset), key=lambda r: (r["method"], r.get("seed", 0)))
+        steps = sorted({p["step"] for r in group for p in r["curve"] if p["step"] % every == 0})
+        lines += [f"`{dataset}`:", "", f"| method | seed | {' | '.join(f'{s / 1000:g}k' for s in steps)} |",
+                  f"| --- | ---: |{' ---: |' * len(steps)}"]  # fmt: skip
+        for result in group:
+            scores = {p["step"]: p.get("normalized_score") for p in result["curve"]}
+            cells = ["" if scores.get(s) is None else f"{scores[s]:.1f}" for s in steps]
+            lines.append(
+                f"| {METHOD_LABELS.get(result['method'], result['method'])} | {result.get('seed')} | {' | '.join(cells)} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("folders", nargs="+", help="suite results folders or folders of job JSONs")
+    parser.add_argument("--point", help="only the jobs of this sweep point, e.g. real_ratio=0.5")
+    parser.add_argument("--data-level", nargs="*", default=[], metavar="ID=SCORE", help="the data's level of a dataset")
+    parser.add_argument("--every", type=int, default=5000, help="curve columns every this many updates")
+    parser.add_argument("--output", help="also write the report here")
+    args = parser.parse_args()
+    results = load_results(args.folders, args.point)
+    if not results:
+        raise SystemExit(f"No finished job results in {args.folders} (point {args.point!r}).")
+    scores = dataset_scores([r["dataset"] for r in results])
+    for item in args.data_level:
+        dataset_id, _, score = item.rpartition("=")
+        if not dataset_id:
+            raise SystemExit(f"--data-level takes ID=SCORE, got {item!r}")
+        scores[dataset_id] = float(score)
+    text = report(results, scores, args.every)
+    print(text)
+    if args.output:
+        with atomic_path(args.output, "the learning report") as tmp:
+            tmp.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
