@@ -55,7 +55,9 @@ METHODS = {
     "none": lambda args: None,
     "mi_literal": lambda args: "mi_literal",  # Eq. 4 as written (0.1.0's "mi")
     # the default scoring
-    "mi": lambda args: MutualInformationRegularizer(rollout_length=args.mi_rollout_length, temperature=args.temperature),
+    "mi": lambda args: MutualInformationRegularizer(
+        rollout_length=args.mi_rollout_length, temperature=args.temperature, scoring=args.scoring
+    ),
 }
 
 
@@ -69,7 +71,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--diversity-coef", type=float, default=1.5)
     parser.add_argument("--fidelity-coefs", type=float, nargs="+", default=[1.0], help="MoDAP's fidelity_coef of each mi run")
-    parser.add_argument("--temperature", type=float, default=1.0, help="of the default (epistemic) scoring")
+    parser.add_argument("--temperature", type=float, default=1.0, help="of the mi method's scoring")
+    parser.add_argument("--scoring", default="epistemic", choices=["epistemic", "whitened"], help="of the mi method")
     parser.add_argument("--mi-rollout-length", type=int, default=None, help="k of the MI rollouts (default: --rollout-length)")
     parser.add_argument("--rollout-length", type=int, default=5, help="k of the SAC segments")
     parser.add_argument("--rollout-horizon", type=int, default=None, help="steps of each model rollout (a multiple of k)")

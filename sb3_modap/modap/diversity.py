@@ -87,7 +87,8 @@ class MutualInformationRegularizer(DiversityRegularizer):
     :param rollout_length: ``k`` (``None``: the algorithm's ``rollout_length``)
     :param log_prob_clip: bound of the per-step log-likelihoods
     :param obs_clip_margin: widening of the state clipping range, as in the rollout generator
-    :param scoring: ``"epistemic"`` (shared holdout-error scale) or ``"literal"`` (each elite's own std, Eq. 4)
+    :param scoring: ``"epistemic"`` (shared holdout-error scale), ``"whitened"`` (one scale, the data's spread of each
+        target dimension: the targets are standardised) or ``"literal"`` (each elite's own std, Eq. 4)
     :param temperature: log-likelihoods are divided by it (``> 1`` softens a saturated posterior)
     :param detach_states: score each generated step as a function of its own prediction only (no gradient through
         the model states that earlier steps generated)
@@ -96,7 +97,7 @@ class MutualInformationRegularizer(DiversityRegularizer):
     :param obs_margin: deprecated name of ``obs_clip_margin``
     """
 
-    SCORINGS = ("epistemic", "literal")
+    SCORINGS = ("epistemic", "literal", "whitened")
 
     def __init__(
         self,
@@ -165,6 +166,9 @@ class MutualInformationRegularizer(DiversityRegularizer):
         target = step.target.unsqueeze(0)
         if self.scoring == "epistemic":
             log_lik = -0.5 * ((target - step.mean) / dynamics.epistemic_std).square().sum(-1)
+        elif self.scoring == "whitened":
+            # one scale for every dimension in the data's standardised units: no dimension is cheap to separate on
+            log_lik = -0.5 * (target - step.mean).square().sum(-1)
         else:
             log_lik = dynamics.normalized_log_prob(target, step.mean, step.logstd)
         return (log_lik / self.temperature).clamp(-self.log_prob_clip, self.log_prob_clip)
