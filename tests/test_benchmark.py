@@ -234,6 +234,22 @@ def test_protocols_keep_the_papers_algorithm_whatever_the_defaults(tmp_path):
     assert (job.kwargs["actor_bc_coef"], job.kwargs["real_ratio"]) == (0.4, 0.5)
 
 
+def test_job_names_follow_what_a_regularizer_name_means(tmp_path, monkeypatch):
+    """A job's name digests every setting it runs with, the regulariser's own too: when a default or the meaning of a
+    name changes, the suite starts new jobs instead of reporting earlier results under the new meaning."""
+    from sb3_modap.modap.diversity import MutualInformationRegularizer
+
+    def job_ids() -> dict[str, str]:
+        jobs, _ = build_suite(["a/b/c-v0"], ["mi_whitened", "maple"], [0], str(tmp_path), protocol="cpu")
+        return {job.method: job.job_id for job in jobs}
+
+    before = job_ids()
+    assert before == job_ids()
+    monkeypatch.setattr(MutualInformationRegularizer, "WHITENED_TEMPERATURE", 0.3)
+    after = job_ids()
+    assert after["mi_whitened"] != before["mi_whitened"] and after["maple"] == before["maple"]
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [

@@ -91,6 +91,22 @@ def test_epistemic_scoring_matches_the_closed_form() -> None:
     assert loss.item() == pytest.approx(np.logaddexp(0.0, ratio).mean() - math.log(2), abs=0.01)
 
 
+@pytest.mark.parametrize("temperature", [None, 0.5])
+def test_whitened_scoring_matches_the_closed_form(temperature: float | None) -> None:
+    # one scale on every dimension, sqrt(temperature) in the standardised target units (0.1 unless given), whatever
+    # the holdout errors: the epistemic closed form with s = sqrt(temperature)
+    delta = 0.5
+    ensemble, sigma = gaussian_ensemble(np.array([[0.0, 0.0, 0.0], [delta, 0.0, 0.0]]), logstd=-1.5, holdout_rmse=5.0)
+    loss, _ = mi_loss(ensemble, 20000, scoring="whitened", temperature=temperature)
+    scale = math.sqrt(0.1 if temperature is None else temperature)
+    z = np.random.default_rng(0).normal(size=2_000_000)
+    ratio = -K * delta**2 / (2 * scale**2) + (delta * sigma / scale**2) * math.sqrt(K) * z
+    assert loss.item() == pytest.approx(np.logaddexp(0.0, ratio).mean() - math.log(2), abs=0.01)
+    named = make_diversity_regularizer("mi_whitened")
+    assert isinstance(named, MutualInformationRegularizer) and (named.scoring, named.temperature) == ("whitened", 0.1)
+    assert MutualInformationRegularizer().temperature == 1.0  # the epistemic default keeps its own
+
+
 def test_literal_scoring_saturates_where_epistemic_keeps_a_gradient() -> None:
     # the regime measured on MuJoCo data: tiny stds next to the elites' differences identify every rollout
     deltas = 0.2 * np.eye(3)
@@ -195,7 +211,7 @@ def test_mean_statistics_mixes_device_tensors_and_numbers() -> None:
 
 def test_the_holdout_check_runs_once_per_measurement(monkeypatch) -> None:
     ensemble, _ = gaussian_ensemble(np.eye(3), logstd=-1.0)
-    regularizer = MutualInformationRegularizer(rollout_length=K)
+    regularizer = MutualInformationRegularizer(rollout_length=K, scoring="epistemic")
     syncs: list[int] = []
     original = th.Tensor.all
     monkeypatch.setattr(th.Tensor, "all", lambda self, *args, **kwargs: syncs.append(1) or original(self, *args, **kwargs))

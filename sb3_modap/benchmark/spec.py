@@ -59,6 +59,7 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
 # --methods: the constructor arguments each method sets (and that -params / --sweep may not change)
 METHODS: dict[str, dict[str, Any]] = {
     "mi": dict(diversity_regularizer="mi", uncertainty_penalty=0.0),  # MoDAP
+    "mi_whitened": dict(diversity_regularizer="mi_whitened", uncertainty_penalty=0.0),  # MoDAP, MI in the data's units
     "none": dict(diversity_regularizer=None, uncertainty_penalty=0.0),  # frozen models, no penalty (the ablation)
     "maple": dict(diversity_regularizer=None, uncertainty_penalty=0.25),  # MAPLE: frozen models, MOPO-style penalty
 }
@@ -68,8 +69,14 @@ METHODS: dict[str, dict[str, Any]] = {
 METHOD_TUNABLE: dict[str, frozenset[str]] = {
     "maple": frozenset({"uncertainty_penalty"}),
     "mi": frozenset({"uncertainty_penalty"}),
+    "mi_whitened": frozenset({"uncertainty_penalty"}),
 }
-METHOD_LABELS = {"mi": "MoDAP (mi)", "none": "frozen models (none)", "maple": "MAPLE-mode (maple)"}
+METHOD_LABELS = {
+    "mi": "MoDAP (mi)",
+    "mi_whitened": "MoDAP (mi, whitened)",
+    "none": "frozen models (none)",
+    "maple": "MAPLE-mode (maple)",
+}
 
 # the constructor arguments that make an ensemble: jobs agreeing on them (and on the dataset) share one
 ENSEMBLE_KEYS = ("n_models", "n_init_models", "dynamics_kwargs")
@@ -82,6 +89,27 @@ def constructor_arguments() -> list[str]:
     from sb3_modap import MoDAP
 
     return [name for name in inspect.signature(MoDAP).parameters if name != "self"]
+
+
+def resolved_settings(kwargs: dict[str, Any]) -> dict[str, Any]:
+    """
+    Every setting a job runs with: ``kwargs`` over MoDAP's defaults, a regulariser given by name replaced by its own
+    settings, so that a job's name changes when a default or the meaning of ``"mi"`` does.
+
+    :param kwargs: the job's constructor arguments
+    :return: the settings, without those the suite sets itself
+    """
+    from sb3_modap import MoDAP
+    from sb3_modap.modap.diversity import make_diversity_regularizer
+
+    parameters = inspect.signature(MoDAP).parameters
+    settings = {name: p.default for name, p in parameters.items() if name not in _RESERVED and p.default is not p.empty}
+    settings.update(kwargs)
+    regularizer = settings.get("diversity_regularizer")
+    if isinstance(regularizer, str):
+        instance = make_diversity_regularizer(regularizer, settings.get("obs_clip_margin", 0.1))
+        settings["diversity_regularizer"] = None if instance is None else [type(instance).__name__, instance.get_settings()]
+    return settings
 
 
 def _check_keys(keys: list[str], origin: str) -> None:
@@ -309,8 +337,9 @@ def build_suite(
             fixed = {key: value for key, value in METHODS[method].items() if key not in tunable}
             job_kwargs = {**{key: METHODS[method][key] for key in tunable}, **kwargs, **fixed}
             # steps and device stay out of the name: a longer --steps resumes a finished job, and devices differ
+            settings = resolved_settings(job_kwargs)
             digest = hashlib.sha1(
-                canonical([dataset, method, seed, job_kwargs, eval_freq, eval_episodes, os.path.basename(path)]).encode()
+                canonical([dataset, method, seed, settings, eval_freq, eval_episodes, os.path.basename(path)]).encode()
             )
             label = "-".join(filter(None, [slug(dataset), method, f"s{seed}", slug(point_label(point).replace(" ", ","))]))
             jobs.append(

@@ -82,14 +82,21 @@ class MutualInformationRegularizer(DiversityRegularizer):
     model when each model's prediction is known only up to the error the data leave, so two models count as
     different where their means differ by more than the models' error on held-out data, and the loss keeps a
     gradient until they do. The policy terms still cancel (the scale does not depend on ``m'``). When the models
-    are right (exact means, homoscedastic noise), the holdout RMSE is the noise std and both scorings agree.
+    are right (exact means, homoscedastic noise), the holdout RMSE is the noise std and both scorings agree. Its
+    scale is smallest where the data are most precise, so the cheapest way to be identifiable is a small bias of
+    each elite there (Hopper's height: per-elite error x497 without a trust region). ``"whitened"`` scores with one
+    scale on every dimension, ``sqrt(temperature)`` times the data's spread of that target dimension
+    (the targets are standardised): ``l_m'(tau) = -sum_t ||y_t - mu_m'(s_t, a_t)||^2 / (2 * temperature)``. No
+    dimension is then cheaper to separate on than another in the data's own units, and the fidelity trust region
+    holds every dimension on the data while the elites move apart where the data do not reach (``docs/diversity.md``).
 
     :param rollout_length: ``k`` (``None``: the algorithm's ``rollout_length``)
     :param log_prob_clip: bound of the per-step log-likelihoods
     :param obs_clip_margin: widening of the state clipping range, as in the rollout generator
     :param scoring: ``"epistemic"`` (shared holdout-error scale), ``"whitened"`` (one scale, the data's spread of each
         target dimension: the targets are standardised) or ``"literal"`` (each elite's own std, Eq. 4)
-    :param temperature: log-likelihoods are divided by it (``> 1`` softens a saturated posterior)
+    :param temperature: log-likelihoods are divided by it (``> 1`` softens a saturated posterior; ``None``: 0.1 for
+        the whitened scoring, a scale of 0.32 of the data's spread, measured in ``docs/diversity.md``; 1 otherwise)
     :param detach_states: score each generated step as a function of its own prediction only (no gradient through
         the model states that earlier steps generated)
     :param first_scored_step: steps before it are generated but not scored (``1``: not the steps taken from the
@@ -98,6 +105,7 @@ class MutualInformationRegularizer(DiversityRegularizer):
     """
 
     SCORINGS = ("epistemic", "literal", "whitened")
+    WHITENED_TEMPERATURE = 0.1
 
     def __init__(
         self,
@@ -105,7 +113,7 @@ class MutualInformationRegularizer(DiversityRegularizer):
         log_prob_clip: float = 100.0,
         obs_clip_margin: float = 0.1,
         scoring: str = "epistemic",
-        temperature: float = 1.0,
+        temperature: float | None = None,
         detach_states: bool = True,
         first_scored_step: int = 1,
         obs_margin: float | None = None,
@@ -115,6 +123,8 @@ class MutualInformationRegularizer(DiversityRegularizer):
             obs_clip_margin = obs_margin
         if scoring not in self.SCORINGS:
             raise ValueError(f"scoring must be one of {self.SCORINGS}, got {scoring!r}")
+        if temperature is None:
+            temperature = self.WHITENED_TEMPERATURE if scoring == "whitened" else 1.0
         if not temperature > 0:
             raise ValueError(f"temperature must be > 0, got {temperature!r}")
         self.rollout_length = rollout_length
@@ -218,8 +228,9 @@ def make_diversity_regularizer(
     regularizer: str | DiversityRegularizer | None, obs_clip_margin: float = 0.1
 ) -> DiversityRegularizer | None:
     """
-    :param regularizer: ``"mi"`` (or ``"mutual_information"``), ``"mi_literal"`` (Eq. 4 as written: each elite's own
-        std), ``None`` (or ``"none"``, ``"maple"``: no regulariser, MAPLE-style frozen models) or an instance
+    :param regularizer: ``"mi"`` (or ``"mutual_information"``), ``"mi_whitened"`` (scored in the data's standardised
+        units), ``"mi_literal"`` (Eq. 4 as written: each elite's own std), ``None`` (or ``"none"``, ``"maple"``: no
+        regulariser, MAPLE-style frozen models) or an instance
     :param obs_clip_margin: state clipping margin given to a regulariser made from a name
     :return: the regulariser instance, or ``None``
     """
@@ -227,6 +238,8 @@ def make_diversity_regularizer(
         return regularizer
     if isinstance(regularizer, str) and regularizer.lower() in ("mi", "mutual_information"):
         return MutualInformationRegularizer(obs_clip_margin=obs_clip_margin)
+    if isinstance(regularizer, str) and regularizer.lower().replace("-", "_") == "mi_whitened":
+        return MutualInformationRegularizer(obs_clip_margin=obs_clip_margin, scoring="whitened")
     if isinstance(regularizer, str) and regularizer.lower().replace("-", "_") == "mi_literal":
         # the paper's Eq. 4 as written: each elite scores with its own std, all k steps, gradients through the states
         return MutualInformationRegularizer(
@@ -235,6 +248,6 @@ def make_diversity_regularizer(
     if isinstance(regularizer, str) and regularizer.lower() in ("none", "maple"):
         return None
     raise ValueError(
-        f"Unknown diversity_regularizer {regularizer!r}: use 'mi' (MoDAP), 'mi_literal', None (MAPLE-style) "
+        f"Unknown diversity_regularizer {regularizer!r}: use 'mi' (MoDAP), 'mi_whitened', 'mi_literal', None (MAPLE-style) "
         "or an instance of sb3_modap.modap.diversity.DiversityRegularizer."
     )

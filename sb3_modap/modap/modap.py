@@ -73,7 +73,8 @@ class MoDAP(OfflineAlgorithm):
         to bootstrap almost only from model states; the default, 0.5, is the one measured on D4RL-quality data,
         ``docs/results.md``)
     :param hidden_refresh_freq: recompute the GRU states of the real data every this many iterations
-    :param diversity_regularizer: ``"mi"`` (MoDAP), ``None`` (frozen models, MAPLE-style) or a ``DiversityRegularizer``.
+    :param diversity_regularizer: ``"mi"`` (MoDAP), ``"mi_whitened"`` (MoDAP's MI scored in the data's standardised
+        units, ``docs/diversity.md``), ``None`` (frozen models, MAPLE-style) or a ``DiversityRegularizer``.
         The MI loss scores every elite on every elite's rollouts: its cost grows as
         ``n_models**2 * diversity_batch_size * rollout_length`` ensemble passes per model update step
     :param diversity_coef: ``lambda``, the weight of the diversity loss
