@@ -56,6 +56,7 @@ def main() -> None:
     parser.add_argument("--coefs", type=float, nargs="+", default=[0.0, 0.3, 1.0, 3.0, 10.0, 30.0])
     parser.add_argument("--lambdas", type=float, nargs="+", default=[1.5])
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--regularizer", default="mi", choices=["mi", "mi_whitened"], help="MoDAP's diversity_regularizer")
     args = parser.parse_args()
     th.set_num_threads(1)
     settings = {**SETTINGS[args.data], "seed": args.seed, "device": "cpu"}
@@ -106,7 +107,7 @@ def main() -> None:
     rows = []
     for lam in args.lambdas:
         for coef in args.coefs:
-            model = trained(diversity_regularizer="mi", diversity_coef=lam, fidelity_coef=coef)
+            model = trained(diversity_regularizer=args.regularizer, diversity_coef=lam, fidelity_coef=coef)
             ratio = elite_mse(model) / frozen_mse
             rows.append(
                 {"diversity_coef": lam, "fidelity_coef": coef, "worst_ratio": float(ratio.max()),
@@ -116,7 +117,7 @@ def main() -> None:
             print(rows[-1], flush=True)
     load = os.getloadavg()
     lines = [
-        f"# Fidelity against diversity: {args.data} (seed {args.seed}, load average {load[0]:.2f})", "",
+        f"# Fidelity against diversity: {args.data}, {args.regularizer} (seed {args.seed}, load average {load[0]:.2f})", "",
         "| λ | fidelity_coef | worst per-elite, per-dimension MSE ratio | per dimension | off-support disagreement |",
         "| ---: | ---: | ---: | --- | ---: |",
     ]  # fmt: skip
@@ -127,7 +128,7 @@ def main() -> None:
             f" x{row['off_support_ratio']:.2f} |"
         )
     RESULTS_DIR.mkdir(exist_ok=True)
-    stem = RESULTS_DIR / f"fidelity_frontier_{args.data}"
+    stem = RESULTS_DIR / f"fidelity_frontier_{args.data}{'' if args.regularizer == 'mi' else '_' + args.regularizer}"
     stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
     stem.with_suffix(".json").write_text(json.dumps({"rows": rows, "load_average": load, "time": time.time()}, indent=1))
     print("\n".join(lines))
