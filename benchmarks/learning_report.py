@@ -4,7 +4,8 @@ Reads the job JSONs (``<results>/jobs/*.json`` of a suite folder, or a folder of
 ``benchmarks/results/learning/d4rl-real-ratio/``) and writes a markdown report: per dataset, sweep point and method,
 the step at which each seed first reached the data's normalised return, whether its last 3 evaluations all stayed at
 80% of it or above, and their mean over the seeds; MoDAP against MAPLE-mode by that mean; each seed's curve every
-``--every`` steps. Only finished jobs count (a job still running toward a longer ``--steps`` is left out)::
+``--every`` steps. Only finished jobs count (a job still running toward a longer ``--steps`` is left out;
+``--min-steps`` keeps the jobs trained at least that far, so that seeds of different lengths are not averaged)::
 
     python benchmarks/learning_report.py benchmarks/results/learning/d4rl-real-ratio --point real_ratio=0.5 \\
         --output benchmarks/results/learning/d4rl-real-ratio/REPORT.md
@@ -25,7 +26,7 @@ from sb3_modap.benchmark.spec import METHOD_LABELS
 from sb3_modap.common.save_util import atomic_path
 
 
-def load_results(folders: list[str], point: str | None) -> list[dict]:
+def load_results(folders: list[str], point: str | None, min_steps: int = 0) -> list[dict]:
     results = {}
     for folder in folders:
         pattern = (
@@ -35,7 +36,7 @@ def load_results(folders: list[str], point: str | None) -> list[dict]:
         )
         for path in sorted(glob.glob(pattern)):
             result = read_json(path)
-            if not result or result.get("status") != "done" or "curve" not in result:
+            if not result or result.get("status") != "done" or "curve" not in result or result["steps"] < min_steps:
                 continue
             label = ",".join(f"{key}={value}" for key, value in (result.get("point") or {}).items())
             if point is None or label == point:
@@ -89,10 +90,11 @@ def main() -> None:
     parser.add_argument("folders", nargs="+", help="suite results folders or folders of job JSONs")
     parser.add_argument("--point", help="only the jobs of this sweep point, e.g. real_ratio=0.5")
     parser.add_argument("--data-level", nargs="*", default=[], metavar="ID=SCORE", help="the data's level of a dataset")
+    parser.add_argument("--min-steps", type=int, default=0, help="only the jobs trained this far (a curve's length)")
     parser.add_argument("--every", type=int, default=5000, help="curve columns every this many updates")
     parser.add_argument("--output", help="also write the report here")
     args = parser.parse_args()
-    results = load_results(args.folders, args.point)
+    results = load_results(args.folders, args.point, args.min_steps)
     if not results:
         raise SystemExit(f"No finished job results in {args.folders} (point {args.point!r}).")
     scores = dataset_scores([r["dataset"] for r in results])
