@@ -71,7 +71,9 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--diversity-coef", type=float, default=1.5)
     parser.add_argument("--fidelity-coefs", type=float, nargs="+", default=[1.0], help="MoDAP's fidelity_coef of each mi run")
-    parser.add_argument("--temperature", type=float, default=1.0, help="of the mi method's scoring")
+    parser.add_argument("--temperature", type=float, default=None, help="of the mi method's scoring (its own default)")
+    parser.add_argument("--real-ratio", type=float, default=0.05, help="MoDAP's real_ratio (the recorded tables: 0.05)")
+    parser.add_argument("--actor-bc-coef", type=float, default=0.0, help="MoDAP's actor_bc_coef (the tables: 0)")
     parser.add_argument("--scoring", default="epistemic", choices=["epistemic", "whitened"], help="of the mi method")
     parser.add_argument("--mi-rollout-length", type=int, default=None, help="k of the MI rollouts (default: --rollout-length)")
     parser.add_argument("--rollout-length", type=int, default=5, help="k of the SAC segments")
@@ -189,6 +191,9 @@ def main() -> None:
         diversity_starts=args.diversity_starts,
         diversity_coef=args.diversity_coef,
         policy_kwargs=dict(net_arch=args.net_arch, gru_hidden_size=args.gru_hidden_size),
+        # the policy of the recorded tables (MoDAP's defaults before 0.2.0): the regulariser's effect, not the setting's
+        real_ratio=args.real_ratio,
+        actor_bc_coef=args.actor_bc_coef,
     )
     ensemble_path = Path(args.ensemble) if args.ensemble else RESULTS / f"diversity_{tag}_ensemble.pt"
     if args.ensemble and not ensemble_path.exists():

@@ -18,8 +18,10 @@ import os
 def setting(args: dict) -> str:
     """The MI settings a result file ran with, beyond the defaults."""
     parts = [f"scoring {args.get('scoring', 'epistemic')}"]
-    if args.get("temperature", 1.0) not in (None, 1.0):
-        parts.append(f"T {args['temperature']:g}")
+    own = 0.1 if args.get("scoring") == "whitened" else 1.0  # the scoring's own default (MutualInformationRegularizer)
+    temperature = own if args.get("temperature") is None else args["temperature"]
+    if temperature != 1.0:
+        parts.append(f"T {temperature:g}")
     if args.get("mi_actions", "policy") != "policy":
         parts.append(f"{args['mi_actions']} actions")
     if args.get("diversity_starts", "data") != "data":

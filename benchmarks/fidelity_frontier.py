@@ -37,6 +37,8 @@ from sb3_modap.common.embedded import EMBEDDED_DATASETS
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
+# both with the policy of the recorded tables (MoDAP's defaults before 0.2.0: real_ratio 0.05, no actor BC term)
+PAPER_POLICY = dict(real_ratio=0.05, actor_bc_coef=0.0)
 SETTINGS = {
     "synthetic": dict(
         n_models=3, n_init_models=4, rollout_length=5, rollout_batch_size=500, rollout_freq=100, batch_size=64,
@@ -59,7 +61,7 @@ def main() -> None:
     parser.add_argument("--regularizer", default="mi", choices=["mi", "mi_whitened"], help="MoDAP's diversity_regularizer")
     args = parser.parse_args()
     th.set_num_threads(1)
-    settings = {**SETTINGS[args.data], "seed": args.seed, "device": "cpu"}
+    settings = {**SETTINGS[args.data], **PAPER_POLICY, "seed": args.seed, "device": "cpu"}
     if args.data == "synthetic":
         from test_fidelity import precise_and_noisy_dataset
 

@@ -21,7 +21,7 @@ from sb3_modap import MoDAP
 from sb3_modap.benchmark import build_suite, parse_sweep, run_suite, write_reports
 from sb3_modap.benchmark.__main__ import main
 from sb3_modap.benchmark.job import saves_model_buffer
-from sb3_modap.benchmark.report import data_level_rows, dataset_scores
+from sb3_modap.benchmark.report import data_level_rows, dataset_scores, folder_results
 from sb3_modap.common.data import load_offline_data
 from sb3_modap.common.dynamics import DynamicsEnsemble
 
@@ -317,6 +317,18 @@ def test_reports(tmp_path):
     assert "| `d/x/medium-v0` (14.2) |  | MoDAP (mi) | 20 | 20 / 10 | 0 of 2 | 21.7 |" in table
 
 
+def test_folder_results_keep_one_job_per_seed(tmp_path):
+    """Jobs of another version (other settings under the same labels, another name) are not averaged with this run's."""
+    (tmp_path / "jobs").mkdir()
+    older = {**fake_result("mi", 0, [0.0, 1.0]), "job_id": "d-mi-0-older"}
+    other_seed = {**fake_result("mi", 1, [0.0, 2.0]), "job_id": "d-mi-1-older"}
+    for result in (older, other_seed):
+        (tmp_path / "jobs" / f"{result['job_id']}.json").write_text(json.dumps(result))
+    ours = [{**fake_result("mi", 0, [0.0, 5.0]), "job_id": "d-mi-0-new"}]
+    assert [r["job_id"] for r in folder_results(str(tmp_path), ours)] == ["d-mi-0-new", "d-mi-1-older"]
+    assert [r["job_id"] for r in folder_results(str(tmp_path), [])] == ["d-mi-0-older", "d-mi-1-older"]
+
+
 def test_data_level_rows():
     results = [
         fake_result("mi", 0, [0.0, 50.0, 45.0, 60.0]),  # reaches 50 at 10, holds (45 >= 0.8 * 50)
@@ -327,8 +339,10 @@ def test_data_level_rows():
     assert rows["mi"]["reached_at"] == [10, 30] and rows["mi"]["held"] == [True, False]
     assert rows["mi"]["last_mean"] == pytest.approx((155 / 3 + 139 / 3) / 2)
     assert rows["maple"]["reached_at"] == [None] and rows["maple"]["held"] == [False] and rows["mi"]["steps"] == [30, 30]
-    # a level at or below 0 asks for no fraction of it; a dataset without a level is left out
-    assert data_level_rows(results[2:], {"d/x/medium-v0": -5.0})[0]["held"] == [True]
+    # a level at or below 0 must be kept whole; a dataset without a level is left out
+    assert data_level_rows(results[2:], {"d/x/medium-v0": 10.0})[0]["held"] == [True]
+    assert data_level_rows([fake_result("maple", 0, [-9.0, -4.0, -3.0, -6.0])], {"d/x/medium-v0": -5.0})[0]["held"] == [False]
+    assert data_level_rows([fake_result("maple", 0, [-9.0, -4.0, -3.0, -5.0])], {"d/x/medium-v0": -5.0})[0]["held"] == [True]
     assert data_level_rows(results, {"other/x/medium-v0": 50.0}) == []
 
 

@@ -1,5 +1,6 @@
 """The SAC update's implementation choices keep its numbers, and zips saved by earlier versions act as they did."""
 
+import io
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +36,9 @@ def test_saved_zip_keeps_its_algorithm_for_settings_added_later(version, tmp_pat
     path = DATA / f"modap-{version}-pendulum.zip"
     model = MoDAP.load(path, device="cpu")
     assert (model.fidelity_coef, model.actor_bc_coef, model.bc_warmup_steps) == (0.0, 0.0, 0)
+    with open(path, "rb") as file:  # from a file object too, as SB3 allows
+        from_file = MoDAP.load(io.BytesIO(file.read()), device="cpu")
+    assert (from_file.fidelity_coef, from_file.actor_bc_coef, from_file.real_ratio) == (0.0, 0.0, model.real_ratio)
     assert (model.uncertainty_normalization, model.rollout_uncertainty_quantile) == (None, None)
     assert MoDAP.load(path, device="cpu", fidelity_coef=2.0).fidelity_coef == 2.0
     model.fidelity_coef = 1.0

@@ -82,7 +82,7 @@ def data_level_rows(
     """
     Each (dataset, sweep point, method) against its behaviour data: the first step at which each seed's curve reached
     the data's normalised return, whether its last ``last_n`` evaluations all stay at ``hold_fraction`` of it or above,
-    and the mean of those evaluations over the seeds (for a data level at or below 0, no fraction of it is asked).
+    and the mean of those evaluations over the seeds (a data level at or below 0 must be kept whole).
 
     :param results: the job results
     :param data_scores: the behaviour data's normalised return per dataset (:func:`dataset_scores`)
@@ -102,7 +102,8 @@ def data_level_rows(
             scores = [_score(p) for p in curve]
             reached_at.append(next((p["step"] for p, score in zip(curve, scores) if score >= level), None))
             last = scores[-last_n:]
-            held.append(len(last) == last_n and min(last) >= hold_fraction * max(level, 0.0))
+            threshold = hold_fraction * level if level > 0 else level
+            held.append(len(last) == last_n and min(last) >= threshold)
             last_means.append(float(np.mean(last)))
             steps.append(curve[-1]["step"])
         rows.append(dict(
@@ -293,17 +294,27 @@ def folder_results(results_dir: str, results: list[dict[str, Any]]) -> list[dict
 
     :param results_dir: the suite's results folder
     :param results: this run's job results
-    :return: ``results`` followed by the other finished jobs, in file order
+    :return: ``results`` followed by the other finished jobs, by job id; of several jobs with the same dataset, sweep
+        point, method and seed (another version's settings under the same labels), only this run's or the newest
     """
     from sb3_modap.benchmark.job import read_json
 
+    def key(result: dict[str, Any]) -> tuple[Any, ...]:
+        return result.get("dataset"), point_label(result.get("point") or {}), result.get("method"), result.get("seed")
+
     ours = {result.get("job_id") for result in results}
+    # one result per dataset, point, method and seed: this run's, else the newest (a job of another version, whose
+    # settings differ under the same labels, is not averaged with it)
+    seen = {key(result) for result in results}
     earlier = []
-    for path in sorted(glob.glob(os.path.join(results_dir, "jobs", "*.json"))):
+    paths = sorted(glob.glob(os.path.join(results_dir, "jobs", "*.json")), key=os.path.getmtime, reverse=True)
+    for path in paths:
         result = read_json(path)
         if result is not None and result.get("status") == "done" and result.get("job_id") not in ours:
-            earlier.append(result)
-    return [*results, *earlier]
+            if key(result) not in seen:
+                seen.add(key(result))
+                earlier.append(result)
+    return [*results, *sorted(earlier, key=lambda r: r.get("job_id", ""))]
 
 
 def write_reports(results: list[dict[str, Any]], results_dir: str, data_scores: dict[str, float] | None = None) -> list[str]:

@@ -93,8 +93,9 @@ def constructor_arguments() -> list[str]:
 
 def resolved_settings(kwargs: dict[str, Any]) -> dict[str, Any]:
     """
-    Every setting a job runs with: ``kwargs`` over MoDAP's defaults, a regulariser given by name replaced by its own
-    settings, so that a job's name changes when a default or the meaning of ``"mi"`` does.
+    The settings a job runs with: ``kwargs`` over MoDAP's constructor defaults (not those inside ``policy_kwargs`` or
+    ``dynamics_kwargs``, nor the logging-only ``stats_window_size``), a regulariser given by name replaced by its own
+    settings, so that a job's name changes when such a default or the meaning of ``"mi"`` does.
 
     :param kwargs: the job's constructor arguments
     :return: the settings, without those the suite sets itself
@@ -103,7 +104,8 @@ def resolved_settings(kwargs: dict[str, Any]) -> dict[str, Any]:
     from sb3_modap.modap.diversity import make_diversity_regularizer
 
     parameters = inspect.signature(MoDAP).parameters
-    settings = {name: p.default for name, p in parameters.items() if name not in _RESERVED and p.default is not p.empty}
+    ignored = {*_RESERVED, "stats_window_size"}
+    settings = {name: p.default for name, p in parameters.items() if name not in ignored and p.default is not p.empty}
     settings.update(kwargs)
     regularizer = settings.get("diversity_regularizer")
     if isinstance(regularizer, str):

@@ -506,12 +506,16 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         :return: the model
         """
         dataset = kwargs.pop("dataset", None)
-        saved: set[str] | None = None  # the attributes the zip holds (unknown for a file object)
+        saved: set[str] | None = None  # the attributes the zip holds (unknown for a stream that cannot seek)
         # zips of earlier versions pickled classes under their old module paths (moved_paths): no warning for those
         with quiet_moved_paths():
             if isinstance(path, str | pathlib.Path):
                 path = existing_zip(path)
                 saved = check_saved_zip(path, cls.__name__, custom_objects)
+            elif hasattr(path, "seekable") and path.seekable():
+                position = path.tell()
+                saved = check_saved_zip(path, cls.__name__, custom_objects)  # type: ignore[arg-type]
+                path.seek(position)
             _check_device(device)
             try:
                 model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)

@@ -4,8 +4,9 @@
 # `normalize` must stay False: the datasets hold raw observations.
 
 # The embedded default: a small dataset shipped with sb3-modap; small, fast settings (a few minutes on 2 CPU cores).
-# The paper's algorithm (real_ratio 0.05, no actor BC term): on this easy-to-model set it scores 86-91 normalised at
-# 4k updates against 50-53 with MoDAP's D4RL defaults (data: 41.7; docs/results.md).
+# The paper's algorithm (real_ratio 0.05, no actor BC term): with the README quickstart's settings on this
+# easy-to-model set it scores 86-91 normalised at 4k updates against 50-53 with MoDAP's defaults (data: 41.7;
+# docs/results.md).
 Pendulum-v1:
   n_timesteps: 5000
   policy: MlpGruPolicy
