@@ -21,7 +21,7 @@ import os
 from collections import defaultdict
 
 from sb3_modap.benchmark.job import read_json
-from sb3_modap.benchmark.report import data_level_rows, dataset_scores
+from sb3_modap.benchmark.report import data_level_rows, data_level_table, dataset_scores
 from sb3_modap.benchmark.spec import METHOD_LABELS
 from sb3_modap.common.save_util import atomic_path
 
@@ -46,17 +46,7 @@ def load_results(folders: list[str], point: str | None, min_steps: int = 0) -> l
 
 def report(results: list[dict], data_scores: dict[str, float], every: int) -> str:
     rows = data_level_rows(results, data_scores)
-    lines = [
-        "| dataset (data) | method | seeds | steps | reached at | held | last-3 mean |",
-        "| --- | --- | ---: | --- | --- | --- | ---: |",
-    ]
-    for row in rows:
-        reached = " / ".join("-" if step is None else f"{step / 1000:g}k" for step in row["reached_at"])
-        lines.append(
-            f"| `{row['dataset']}` ({row['data']:.1f}) | {METHOD_LABELS.get(row['method'], row['method'])} | "
-            f"{len(row['held'])} | {'/'.join(str(s) for s in sorted(set(row['steps'])))} | {reached} | "
-            f"{sum(row['held'])} of {len(row['held'])} | {row['last_mean']:.1f} |"
-        )
+    lines = data_level_table(results, data_scores)[1:]  # the table.md block, without its leading blank line
     by_dataset: dict[str, dict[str, float]] = defaultdict(dict)
     for row in rows:
         by_dataset[row["dataset"]][row["method"]] = row["last_mean"]

@@ -113,7 +113,8 @@ def data_level_rows(
     return rows
 
 
-def _data_level_table(results: list[dict[str, Any]], data_scores: dict[str, float]) -> list[str]:
+def data_level_table(results: list[dict[str, Any]], data_scores: dict[str, float]) -> list[str]:
+    """The markdown of :func:`data_level_rows` (none without a data level), as in ``table.md``."""
     rows = data_level_rows(results, data_scores)
     if not rows:
         return []
@@ -165,7 +166,7 @@ def write_table(results: list[dict[str, Any]], path: str, data_scores: dict[str,
         lines.append(f"| {' | '.join(cells)} |")
     lines += _curve_tables(results)
     if data_scores:
-        lines += _data_level_table(results, data_scores)
+        lines += data_level_table(results, data_scores)
         lines += ["", "The behaviour data (mean episode return, normalised): " + ", ".join(
             f"`{dataset}` {score:.1f}" for dataset, score in data_scores.items()
         ) + "."]  # fmt: skip

@@ -236,16 +236,17 @@ def make_diversity_regularizer(
     """
     if regularizer is None or isinstance(regularizer, DiversityRegularizer):
         return regularizer
-    if isinstance(regularizer, str) and regularizer.lower() in ("mi", "mutual_information"):
+    name = regularizer.lower().replace("-", "_") if isinstance(regularizer, str) else None
+    if name in ("mi", "mutual_information"):
         return MutualInformationRegularizer(obs_clip_margin=obs_clip_margin)
-    if isinstance(regularizer, str) and regularizer.lower().replace("-", "_") == "mi_whitened":
+    if name == "mi_whitened":
         return MutualInformationRegularizer(obs_clip_margin=obs_clip_margin, scoring="whitened")
-    if isinstance(regularizer, str) and regularizer.lower().replace("-", "_") == "mi_literal":
+    if name == "mi_literal":
         # the paper's Eq. 4 as written: each elite scores with its own std, all k steps, gradients through the states
         return MutualInformationRegularizer(
             obs_clip_margin=obs_clip_margin, scoring="literal", detach_states=False, first_scored_step=0
         )
-    if isinstance(regularizer, str) and regularizer.lower() in ("none", "maple"):
+    if name in ("none", "maple"):
         return None
     raise ValueError(
         f"Unknown diversity_regularizer {regularizer!r}: use 'mi' (MoDAP), 'mi_whitened', 'mi_literal', None (MAPLE-style) "
