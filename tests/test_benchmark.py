@@ -22,6 +22,7 @@ from sb3_modap.benchmark import build_suite, parse_sweep, run_suite, write_repor
 from sb3_modap.benchmark.__main__ import main
 from sb3_modap.benchmark.job import saves_model_buffer
 from sb3_modap.benchmark.report import data_level_rows, dataset_scores, folder_results
+from sb3_modap.benchmark.spec import resolved_settings
 from sb3_modap.common.data import load_offline_data
 from sb3_modap.common.dynamics import DynamicsEnsemble
 
@@ -139,6 +140,21 @@ def test_off_grid_last_evaluation(dataset, tmp_path):
     saved = np.load(os.path.join(jobs[0].checkpoint_dir, "evaluations.npz"))
     np.testing.assert_array_equal(saved["timesteps"], [0, 25, 30])
     np.testing.assert_array_equal(saved["ep_lengths"], [point["lengths"] for point in result["curve"]])
+    assert "trained_actor_normalized_score" not in result["curve"][-1]
+
+
+def test_averaged_actor_jobs_evaluate_the_trained_actor_beside_it(dataset, tmp_path):
+    """With ``actor_average_tau`` a job's curve also scores the trained actor, on the same starts: at step 0 the two
+    are one actor, so the two scores agree there."""
+    jobs, ensembles = build_suite(
+        [dataset.spec.dataset_id], ["none"], [0], str(tmp_path), protocol="tiny", steps=50, eval_freq=25,
+        eval_episodes=1, params={"actor_average_tau": 0.05},
+    )  # fmt: skip
+    [result] = run_suite(jobs, ensembles, use_ray=False, log=lambda line: None)
+    assert result["status"] == "done", result.get("traceback")
+    first, last = result["curve"][0], result["curve"][-1]
+    assert first["trained_actor_mean_return"] == pytest.approx(first["mean_return"])
+    assert last["trained_actor_mean_return"] != pytest.approx(last["mean_return"], abs=1e-6)
 
 
 def test_failure_isolation_and_shared_ensemble(dataset, tmp_path, monkeypatch, capsys):
@@ -218,6 +234,11 @@ def test_build_suite_grid_and_ensembles(tmp_path):
     assert penalties[1].kwargs["diversity_regularizer"] is None and penalties[1].job_id != penalties[0].job_id
     longer, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), steps=99)
     assert longer[0].job_id == build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path))[0][0].job_id
+    # a setting added later names a job only when set: at its neutral value the names of earlier suites stand
+    plain = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path))[0][0].job_id
+    neutral, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), params={"actor_average_tau": 0.0})
+    averaged, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), params={"actor_average_tau": 0.001})
+    assert neutral[0].job_id == plain != averaged[0].job_id and "actor_average_tau" not in resolved_settings({})
 
 
 def test_protocols_keep_the_papers_algorithm_whatever_the_defaults(tmp_path):

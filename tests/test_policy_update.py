@@ -160,3 +160,39 @@ def test_bc_warm_start_imitates_on_real_minibatches_then_hands_over():
     assert warm._n_real(16) == 16
     with pytest.raises(ValueError, match="bc_warmup_steps"):
         MoDAP("MlpGruPolicy", "Pendulum-v1", bc_warmup_steps=-1)
+
+
+def _actor_vector(actor: th.nn.Module) -> th.Tensor:
+    return th.cat([p.detach().flatten() for p in actor.parameters()])
+
+
+def test_averaged_actor_acts_while_the_trained_one_trains_as_without_it(tmp_path):
+    """``actor_average_tau``: training (the trained actor's weights) is the same as without it; ``predict`` acts with
+    the Polyak average, which lags the trained actor; save/load keeps it, and a zip saved without it starts it from
+    the loaded actor."""
+    models = {}
+    for tau in (0.0, 0.05):
+        models[tau] = MoDAP(
+            "MlpGruPolicy", "Pendulum-v1", seed=0, device="cpu", diversity_regularizer=None, actor_average_tau=tau, **TINY,
+            policy_kwargs=dict(net_arch=[16], gru_hidden_size=8),
+        )  # fmt: skip
+        models[tau].learn(50)
+    plain, averaged = models[0.0], models[0.05]
+    assert plain.policy.actor_average is None and averaged.policy.acting_actor is averaged.policy.actor_average
+    th.testing.assert_close(_actor_vector(averaged.actor), _actor_vector(plain.actor), rtol=0, atol=0)
+    lag = (_actor_vector(averaged.policy.actor_average) - _actor_vector(averaged.actor)).norm()
+    assert lag > 1e-3 * _actor_vector(averaged.actor).norm()
+    obs = np.random.default_rng(0).uniform(-1, 1, size=(4, 3)).astype(np.float32)
+    acted = averaged.predict(obs, deterministic=True)[0]
+    assert not np.allclose(acted, plain.predict(obs, deterministic=True)[0], atol=1e-5)
+
+    averaged.save(tmp_path / "averaged.zip")
+    loaded = MoDAP.load(tmp_path / "averaged.zip", device="cpu")
+    assert loaded.actor_average_tau == 0.05
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], acted, rtol=0, atol=1e-6)
+
+    plain.save(tmp_path / "plain.zip")
+    started = MoDAP.load(tmp_path / "plain.zip", device="cpu", actor_average_tau=0.05)
+    th.testing.assert_close(_actor_vector(started.policy.actor_average), _actor_vector(plain.actor), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="actor_average_tau"):
+        MoDAP("MlpGruPolicy", "Pendulum-v1", actor_average_tau=1.5)

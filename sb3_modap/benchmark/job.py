@@ -210,7 +210,8 @@ class BenchmarkEvalCallback(EvalCallback):
         self.partial_path = os.path.join(log_path, ".evaluations-partial")
         self.log_path = self.partial_path
 
-    def _seed_episodes(self) -> None:
+    def seed_episodes(self) -> None:
+        """Seed the next evaluation's resets by the seed and the model's step."""
         assert self.model is not None
         self.eval_env.seed(self.seed + self.model.num_timesteps)
 
@@ -223,7 +224,7 @@ class BenchmarkEvalCallback(EvalCallback):
         if self.eval_freq <= 0 or self.num_timesteps % self.eval_freq != 0:
             return True
         start = time.time()
-        self._seed_episodes()
+        self.seed_episodes()
         continue_training = super()._on_step()
         self._publish_evaluations()
         self.on_evaluation(
@@ -251,7 +252,7 @@ class BenchmarkEvalCallback(EvalCallback):
         """Evaluate at the model's current step, off the grid (the last step of a run not ending on it)."""
         assert self.model is not None
         start = time.time()
-        self._seed_episodes()
+        self.seed_episodes()
         returns, lengths = evaluate_policy(
             self.model, self.eval_env, self.n_eval_episodes, deterministic=True, return_episode_rewards=True
         )
@@ -398,6 +399,14 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
             {"step": step, "mean_return": mean, "std_return": float(np.std(returns)), "returns": returns,
              "lengths": lengths, "normalized_score": None if score is None else float(score)}
         )  # fmt: skip
+        if model.actor_average_tau > 0:  # the trained actor too, on the same starts: what the average changes
+            callback.seed_episodes()
+            with model.policy.trained_actor_acting():
+                trained_mean, _ = evaluate_policy(model, callback.eval_env, spec.eval_episodes, deterministic=True)
+            trained = float(trained_mean)  # type: ignore[arg-type]
+            trained_score = model.normalized_score(trained)
+            curve[-1]["trained_actor_mean_return"] = trained
+            curve[-1]["trained_actor_normalized_score"] = None if trained_score is None else float(trained_score)
         elapsed = time.time() - learn_start - callback.eval_s
         rate = (step - first_step) / elapsed if step > first_step and elapsed > 0 else None
         nonlocal last_checkpoint

@@ -91,11 +91,17 @@ def constructor_arguments() -> list[str]:
     return [name for name in inspect.signature(MoDAP).parameters if name != "self"]
 
 
+# MoDAP settings added after the job names digested the defaults, whose default leaves a run as it was: named only
+# when set, so that a suite's jobs keep their names (and resume) across the upgrade
+_NAMED_ONLY_WHEN_SET = {"actor_average_tau": 0.0}
+
+
 def resolved_settings(kwargs: dict[str, Any]) -> dict[str, Any]:
     """
     The settings a job runs with: ``kwargs`` over MoDAP's constructor defaults (not those inside ``policy_kwargs`` or
-    ``dynamics_kwargs``, nor the logging-only ``stats_window_size``), a regulariser given by name replaced by its own
-    settings, so that a job's name changes when such a default or the meaning of ``"mi"`` does.
+    ``dynamics_kwargs``, nor the logging-only ``stats_window_size``, nor a setting of ``_NAMED_ONLY_WHEN_SET`` at its
+    neutral value), a regulariser given by name replaced by its own settings, so that a job's name changes when such
+    a default or the meaning of ``"mi"`` does.
 
     :param kwargs: the job's constructor arguments
     :return: the settings, without those the suite sets itself
@@ -107,6 +113,9 @@ def resolved_settings(kwargs: dict[str, Any]) -> dict[str, Any]:
     ignored = {*_RESERVED, "stats_window_size"}
     settings = {name: p.default for name, p in parameters.items() if name not in ignored and p.default is not p.empty}
     settings.update(kwargs)
+    for name, neutral in _NAMED_ONLY_WHEN_SET.items():
+        if settings.get(name) == neutral:
+            settings.pop(name)
     regularizer = settings.get("diversity_regularizer")
     if isinstance(regularizer, str):
         instance = make_diversity_regularizer(regularizer, settings.get("obs_clip_margin", 0.1))

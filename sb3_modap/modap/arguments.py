@@ -16,7 +16,7 @@ _REAL_ARGUMENTS = dict(
     tau=(0.0, 1.0, True, False), gamma=(0.0, 1.0, False, True), real_ratio=(0.0, 1.0, False, False),
     diversity_coef=(0.0, math.inf, False, False), fidelity_coef=(0.0, math.inf, False, False),
     uncertainty_penalty=(0.0, math.inf, False, False), actor_bc_coef=(0.0, math.inf, False, False),
-    obs_clip_margin=(0.0, math.inf, False, False),
+    obs_clip_margin=(0.0, math.inf, False, False), actor_average_tau=(0.0, 1.0, False, False),
 )  # fmt: skip
 
 

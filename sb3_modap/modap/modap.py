@@ -102,6 +102,10 @@ class MoDAP(OfflineAlgorithm):
         entropy term), while the critics and the entropy coefficient train as usual; logged as
         ``train/bc_warmup_nll``. It counts the model's updates over its whole life (a loaded model past it does not
         warm up again); rollouts and model updates run during it as usual; 0 (default) for none
+    :param actor_average_tau: Polyak weight of each gradient step's actor in an averaged actor that ``predict`` acts
+        with (an exponential moving average of the actor's weights over about ``1 / actor_average_tau`` steps, as
+        Diffusion-QL evaluates its EMA actor): the rollouts and the losses use the trained actor, so training is
+        unchanged; 0 (default) acts with the trained actor
     :param uncertainty_penalty: MAPLE/MOPO reward penalty coefficient (0 for MoDAP, 0.25 for MAPLE's D4RL default)
     :param uncertainty_normalization: ``"data"`` divides the penalty's uncertainty by its mean over the dataset's
         transitions, measured at each rollout (Neubay's normalisation): ``uncertainty_penalty`` is then the reward
@@ -142,7 +146,7 @@ class MoDAP(OfflineAlgorithm):
     # zip lacks it (SB3's load would give the constructor's default, which may be another algorithm: fidelity_coef)
     _settings_added_later = (
         "rollout_horizon", "fidelity_coef", "actor_bc_coef", "diversity_starts", "uncertainty_normalization",
-        "rollout_uncertainty_quantile", "bc_warmup_steps", "diversity_probe",
+        "rollout_uncertainty_quantile", "bc_warmup_steps", "diversity_probe", "actor_average_tau",
     )  # fmt: skip
     rollout_horizon: int | None = None
     fidelity_coef: float = 0.0
@@ -152,6 +156,7 @@ class MoDAP(OfflineAlgorithm):
     rollout_uncertainty_quantile: float | None = None
     bc_warmup_steps: int = 0
     diversity_probe: bool = True
+    actor_average_tau: float = 0.0
     policy: MlpGruPolicy
     actor: RecurrentActor
     critic: RecurrentCritic
@@ -188,6 +193,7 @@ class MoDAP(OfflineAlgorithm):
         dynamics_batch_size: int = 256,
         actor_bc_coef: float = 0.4,
         bc_warmup_steps: int = 0,
+        actor_average_tau: float = 0.0,
         uncertainty_penalty: float = 0.0,
         uncertainty_normalization: str | None = None,
         rollout_uncertainty_quantile: float | None = None,
@@ -245,6 +251,7 @@ class MoDAP(OfflineAlgorithm):
         self.dynamics_batch_size = args["dynamics_batch_size"]
         self.actor_bc_coef = args["actor_bc_coef"]
         self.bc_warmup_steps = args["bc_warmup_steps"]
+        self.actor_average_tau = args["actor_average_tau"]
         self.uncertainty_penalty = args["uncertainty_penalty"]
         self.uncertainty_normalization = args["uncertainty_normalization"]
         self.rollout_uncertainty_quantile = args["rollout_uncertainty_quantile"]
@@ -276,8 +283,10 @@ class MoDAP(OfflineAlgorithm):
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         assert self.observation_space is not None and self.action_space is not None
+        # the averaged actor only when asked for: a custom policy class need not know the argument
+        average = dict(average_actor=True) if self.actor_average_tau > 0 else {}
         self.policy = self.policy_class(  # type: ignore[assignment]
-            self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs
+            self.observation_space, self.action_space, self.lr_schedule, **{**self.policy_kwargs, **average}
         ).to(self.device)
         self._create_aliases()
         self.target_entropy, self.log_ent_coef, self.ent_coef_optimizer, self.ent_coef_tensor = make_entropy_coefficient(
@@ -365,6 +374,7 @@ class MoDAP(OfflineAlgorithm):
         names = ("actor_loss", "critic_loss", "ent_coef", "ent_coef_loss", "actor_bc_loss", "bc_warmup_nll")
         stats: dict[str, list[th.Tensor]] = {name: [] for name in names}
         actor_bc_coef = self.actor_bc_coef
+        actor_average = self.policy.actor_average if self.actor_average_tau > 0 else None
         for _ in range(gradient_steps):
             n_real = self._n_real(batch_size)
             batch = self._sample_batch(batch_size)
@@ -421,6 +431,8 @@ class MoDAP(OfflineAlgorithm):
             for param, grad in zip(actor_params, th.autograd.grad(actor_loss, actor_params)):
                 param.grad = grad
             self.actor.optimizer.step()
+            if actor_average is not None:
+                polyak_update(self.actor.parameters(), actor_average.parameters(), self.actor_average_tau)
 
             self._n_updates += 1
             self._watch_losses(actor_loss=actor_loss, critic_loss=critic_loss)  # on the device: no synchronisation

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import copy
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -157,9 +160,12 @@ class MlpGruPolicy(BasePolicy):
     :param n_critics: number of critics
     :param optimizer_class: optimizer of the actor and the critics
     :param optimizer_kwargs: its keyword arguments, except the learning rate
+    :param average_actor: keep ``actor_average``, a Polyak average of the actor's weights that :meth:`predict` acts
+        with (the algorithm updates it; rollouts and the losses use ``actor``)
     """
 
     actor: RecurrentActor
+    actor_average: RecurrentActor | None
     critic: RecurrentCritic
     critic_target: RecurrentCritic
 
@@ -176,6 +182,7 @@ class MlpGruPolicy(BasePolicy):
         n_critics: int = 2,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
+        average_actor: bool = False,
     ):
         super().__init__(
             observation_space,
@@ -196,6 +203,7 @@ class MlpGruPolicy(BasePolicy):
         self.obs_dim = int(np.prod(observation_space.shape))
         self.action_dim = int(np.prod(action_space.shape))
         self._actor_arch, self._critic_arch = actor_arch, critic_arch
+        self.average_actor = bool(average_actor)
         self._build(lr_schedule)
 
     def _encoder(self) -> GruEncoder:
@@ -236,6 +244,9 @@ class MlpGruPolicy(BasePolicy):
         # protocol's sizes (benchmarks/update_profile.py); optimizer_kwargs=dict(fused=True) chooses it
         kwargs = self.optimizer_kwargs
         self.actor = self.make_actor()
+        self.actor_average = None
+        if self.average_actor:  # a copy, not a new actor: drawing new weights would move the random streams
+            self.actor_average = copy.deepcopy(self.actor).requires_grad_(False).train(False)
         self.actor.optimizer = self.optimizer_class(self.actor.parameters(), lr=lr_schedule(1), **kwargs)  # type: ignore[call-arg]
         self.critic = self.make_critic()
         self.critic_target = self.make_critic()
@@ -243,6 +254,28 @@ class MlpGruPolicy(BasePolicy):
         self.critic_target.requires_grad_(False)
         self.critic.optimizer = self.optimizer_class(self.critic.parameters(), lr=lr_schedule(1), **kwargs)  # type: ignore[call-arg]
         self.critic_target.train(False)
+
+    @property
+    def acting_actor(self) -> RecurrentActor:
+        """The actor :meth:`predict` acts with: the averaged one if kept, else the trained one."""
+        return self.actor if self.actor_average is None else self.actor_average
+
+    @contextlib.contextmanager
+    def trained_actor_acting(self) -> Iterator[None]:
+        """Within it, :meth:`predict` acts with the trained actor, also when an averaged one is kept (to compare them)."""
+        average, self.actor_average = self.actor_average, None
+        try:
+            yield
+        finally:
+            self.actor_average = average
+
+    def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False) -> Any:
+        # a policy saved without the averaged actor (before it existed, or with average_actor=False): it starts
+        # from the loaded actor, as it does at construction
+        if self.actor_average is not None and not any(key.startswith("actor_average.") for key in state_dict):
+            actor = {key.removeprefix("actor."): value for key, value in state_dict.items() if key.startswith("actor.")}
+            state_dict = {**state_dict, **{f"actor_average.{key}": value for key, value in actor.items()}}
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -257,6 +290,7 @@ class MlpGruPolicy(BasePolicy):
                 lr_schedule=self._dummy_schedule,
                 optimizer_class=self.optimizer_class,
                 optimizer_kwargs=self.optimizer_kwargs,
+                average_actor=self.average_actor,
             )
         )
         for key in ("features_extractor_class", "features_extractor_kwargs", "normalize_images", "squash_output"):
@@ -300,7 +334,7 @@ class MlpGruPolicy(BasePolicy):
         obs = th.as_tensor(observation).float().reshape(-1, self.obs_dim)
         hidden = th.zeros(len(obs), self.gru_hidden_size, device=obs.device)
         previous = th.zeros(len(obs), self.action_dim, device=obs.device)
-        return self.actor.step(obs, previous, hidden, deterministic)[0]
+        return self.acting_actor.step(obs, previous, hidden, deterministic)[0]
 
     def initial_state(self, n_envs: int) -> tuple[np.ndarray, np.ndarray]:
         """The state at an episode start: zero history and zero previous action."""
@@ -343,7 +377,7 @@ class MlpGruPolicy(BasePolicy):
             keep = 1.0 - th.as_tensor(np.asarray(episode_start, dtype=np.float32).reshape(n_envs, 1), device=self.device)
             hidden = th.as_tensor(hidden_np[0], dtype=th.float32, device=self.device) * keep
             previous = th.as_tensor(previous_np, dtype=th.float32, device=self.device) * keep
-            scaled_action, hidden = self.actor.step(obs_tensor, previous, hidden, deterministic)
+            scaled_action, hidden = self.acting_actor.step(obs_tensor, previous, hidden, deterministic)
         scaled = scaled_action.cpu().numpy()
         next_state = (hidden.cpu().numpy()[None], scaled.astype(np.float32))
         actions = self.unscale_action(scaled).reshape((-1, *(self.action_space.shape or ())))
