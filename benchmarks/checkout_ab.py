@@ -54,6 +54,9 @@ cpu = dict(n_models=5, n_init_models=7, rollout_length=5, rollout_horizon=50, ro
            rollout_freq=1000, real_ratio=0.05, batch_size=128, diversity_batch_size=256, model_update_steps=20,
            policy_kwargs=dict(net_arch=[128, 128], gru_hidden_size=64),
            dynamics_kwargs=dict(net_arch=[200, 200, 200, 200], max_epochs=1), seed=0, device="cpu")
+import inspect
+if "actor_bc_coef" in inspect.signature(MoDAP).parameters:  # the paper's update in every version: no BC term
+    cpu["actor_bc_coef"] = 0.0
 out = {}
 for method, regularizer, penalty in (("maple", None, 0.25), ("mi", "mi", 0.0)):
     model = MoDAP("MlpGruPolicy", "Hopper-v5", dataset=dataset, diversity_regularizer=regularizer,

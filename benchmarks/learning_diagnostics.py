@@ -342,6 +342,7 @@ def make_model(args: argparse.Namespace, env: gym.Env, **overrides: Any) -> MoDA
         rollout_batch_size=args.rollout_batch_size,
         rollout_freq=args.rollout_freq,
         real_ratio=args.real_ratio,
+        actor_bc_coef=args.actor_bc_coef,
         batch_size=args.batch_size,
         diversity_regularizer=None if args.regularizer == "none" else args.regularizer,
         uncertainty_penalty=args.uncertainty_penalty,
@@ -670,6 +671,7 @@ def main() -> None:
         help="--rollouts sim: fraction of rollout starts from states the current policy visits (a control)",
     )
     parser.add_argument("--real-ratio", type=float, default=0.05)
+    parser.add_argument("--actor-bc-coef", type=float, default=0.0, help="the recorded diagnostics: 0 (no BC term)")
     parser.add_argument("--batch-size", type=int, default=128)
     parser.add_argument("--uncertainty-penalty", type=float, default=0.0)
     parser.add_argument("--gamma", type=float, default=None)
