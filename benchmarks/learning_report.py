@@ -21,8 +21,8 @@ import os
 from collections import defaultdict
 
 from sb3_modap.benchmark.job import read_json
-from sb3_modap.benchmark.report import data_level_rows, data_level_table, dataset_scores
-from sb3_modap.benchmark.spec import METHOD_LABELS
+from sb3_modap.benchmark.report import data_level_rows, data_level_table, dataset_scores, with_trained_actor_results
+from sb3_modap.benchmark.spec import method_label
 from sb3_modap.common.save_util import atomic_path
 
 
@@ -41,7 +41,7 @@ def load_results(folders: list[str], point: str | None, min_steps: int = 0) -> l
             label = ",".join(f"{key}={value}" for key, value in (result.get("point") or {}).items())
             if point is None or label == point:
                 results[result["job_id"]] = result  # a job copied into several folders counts once
-    return list(results.values())
+    return with_trained_actor_results(list(results.values()))
 
 
 def report(results: list[dict], data_scores: dict[str, float], every: int) -> str:
@@ -68,9 +68,7 @@ def report(results: list[dict], data_scores: dict[str, float], every: int) -> st
         for result in group:
             scores = {p["step"]: p.get("normalized_score") for p in result["curve"]}
             cells = ["" if scores.get(s) is None else f"{scores[s]:.1f}" for s in steps]
-            lines.append(
-                f"| {METHOD_LABELS.get(result['method'], result['method'])} | {result.get('seed')} | {' | '.join(cells)} |"
-            )
+            lines.append(f"| {method_label(result['method'])} | {result.get('seed')} | {' | '.join(cells)} |")
         lines.append("")
     return "\n".join(lines)
 

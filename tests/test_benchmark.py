@@ -155,6 +155,8 @@ def test_averaged_actor_jobs_evaluate_the_trained_actor_beside_it(dataset, tmp_p
     first, last = result["curve"][0], result["curve"][-1]
     assert first["trained_actor_mean_return"] == pytest.approx(first["mean_return"])
     assert last["trained_actor_mean_return"] != pytest.approx(last["mean_return"], abs=1e-6)
+    table = open(write_reports([result], str(tmp_path))[0]).read()
+    assert "frozen models (none), trained actor" in table and "frozen models (none) |" in table
 
 
 def test_failure_isolation_and_shared_ensemble(dataset, tmp_path, monkeypatch, capsys):

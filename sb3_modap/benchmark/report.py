@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_modap.benchmark.spec import METHOD_LABELS, point_label
+from sb3_modap.benchmark.spec import TRAINED_ACTOR_SUFFIX, method_label, point_label
 from sb3_modap.common.save_util import atomic_path
 
 
@@ -59,6 +59,32 @@ def dataset_scores(dataset_ids: list[str]) -> dict[str, float]:
     return scores
 
 
+def with_trained_actor_results(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """
+    ``results`` and, for each finished job that acted with an averaged actor (``actor_average_tau``), the same job
+    scored with its trained actor on the same starts (its curve's ``trained_actor_*`` scores), as the method
+    ``<method>:trained-actor``: what the averaging changes, from one training run.
+
+    :param results: the job results
+    :return: the results, then the trained actors' (none for jobs without an averaged actor)
+    """
+    trained = []
+    for result in results:
+        curve = result.get("curve") or []
+        if result.get("status") != "done" or not curve or "trained_actor_mean_return" not in curve[-1]:
+            continue
+        points = [
+            {**point, "mean_return": point["trained_actor_mean_return"],
+             "normalized_score": point.get("trained_actor_normalized_score")}
+            for point in curve if "trained_actor_mean_return" in point
+        ]  # fmt: skip
+        trained.append({
+            **result, "method": result["method"] + TRAINED_ACTOR_SUFFIX, "curve": points,
+            "final_return": points[-1]["mean_return"], "final_score": points[-1]["normalized_score"],
+        })  # fmt: skip
+    return [*results, *trained]
+
+
 def _curve_tables(results: list[dict[str, Any]]) -> list[str]:
     """Every finished job's curve, one row per seed, one table per dataset (and sweep point): the score at each step."""
     lines: list[str] = []
@@ -72,7 +98,7 @@ def _curve_tables(results: list[dict[str, Any]]) -> list[str]:
         for method, result in rows:
             scores = {p["step"]: _score(p) for p in result["curve"]}
             cells = [f"{scores[step]:.1f}" if step in scores else "" for step in steps]
-            lines.append(f"| {METHOD_LABELS.get(method, method)} | {result.get('seed', '')} | {' | '.join(cells)} |")
+            lines.append(f"| {method_label(method)} | {result.get('seed', '')} | {' | '.join(cells)} |")
     return lines
 
 
@@ -130,7 +156,7 @@ def data_level_table(results: list[dict[str, Any]], data_scores: dict[str, float
         reached = " / ".join("-" if step is None else str(step) for step in row["reached_at"])
         held = f"{sum(row['held'])} of {len(row['held'])}"
         steps = "/".join(map(str, sorted(set(row["steps"]))))
-        label = METHOD_LABELS.get(row["method"], row["method"])
+        label = method_label(row["method"])
         lines.append(
             f"| `{row['dataset']}` ({row['data']:.1f}) | {row['point']} | {label} | {steps} | {reached} | {held} | "
             f"{row['last_mean']:.1f} |"
@@ -160,7 +186,7 @@ def write_table(results: list[dict[str, Any]], path: str, data_scores: dict[str,
         finals = [r["final_score"] if r.get("final_score") is not None else r["final_return"] for r in group]
         steps = sorted({r["steps"] for r in group})
         rates = [r["updates_per_s"] for r in group if r.get("updates_per_s")]
-        cells = [f"`{dataset}`", *([point] if sweep else []), METHOD_LABELS.get(method, method), _mean_std(finals)]
+        cells = [f"`{dataset}`", *([point] if sweep else []), method_label(method), _mean_std(finals)]
         cells += [str(len(group)), "/".join(map(str, steps)), f"{np.mean(rates):.1f}" if rates else "n/a"]
         cells.append(f"{np.mean([r['wall_s'] for r in group]):.0f}")
         lines.append(f"| {' | '.join(cells)} |")
@@ -216,9 +242,7 @@ def plot_curves(results: list[dict[str, Any]], path: str, data_scores: dict[str,
             by_step = [[_score(next(p for p in r["curve"] if p["step"] == step)) for r in group] for step in common]
             mean, std = np.mean(by_step, axis=1), np.std(by_step, axis=1)
             label = " ".join(
-                filter(
-                    None, [METHOD_LABELS.get(method, method), point, f"({len(group)} seed{'s' if len(group) != 1 else ''})"]
-                )
+                filter(None, [method_label(method), point, f"({len(group)} seed{'s' if len(group) != 1 else ''})"])
             )
             (line,) = axis.plot(common, mean, label=label)
             axis.fill_between(common, mean - std, mean + std, color=line.get_color(), alpha=0.2)
@@ -278,7 +302,7 @@ def plot_sweep(results: list[dict[str, Any]], path: str) -> bool:
             means = [np.mean(by_x[x]) for x in xs]
             stds = [np.std(by_x[x]) for x in xs]
             axis.errorbar([position[x] for x in xs], means, yerr=stds, marker="o", capsize=3, label=label)
-        axis.set_title(f"{dataset}: {METHOD_LABELS.get(method, method)}")
+        axis.set_title(f"{dataset}: {method_label(method)}")
         axis.set_xlabel("rollout length k" if x_key == "rollout_length" else x_key)
         axis.set_ylabel(ylabel)
         axis.grid(alpha=0.3)
@@ -328,6 +352,7 @@ def write_reports(results: list[dict[str, Any]], results_dir: str, data_scores: 
     :return: the paths written
     """
     os.makedirs(results_dir, exist_ok=True)
+    results = with_trained_actor_results(results)
     paths = [os.path.join(results_dir, "table.md")]
     write_table(results, paths[0], data_scores)
     if _groups(results):

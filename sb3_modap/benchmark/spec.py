@@ -77,6 +77,15 @@ METHOD_LABELS = {
     "none": "frozen models (none)",
     "maple": "MAPLE-mode (maple)",
 }
+# the method key of a job's scores with its trained actor, where it acted with the averaged one (actor_average_tau)
+TRAINED_ACTOR_SUFFIX = ":trained-actor"
+
+
+def method_label(method: str) -> str:
+    """A method's name in reports (a key of ``METHOD_LABELS``, with ``TRAINED_ACTOR_SUFFIX`` or not)."""
+    base, trained = method.removesuffix(TRAINED_ACTOR_SUFFIX), method.endswith(TRAINED_ACTOR_SUFFIX)
+    return METHOD_LABELS.get(base, base) + (", trained actor" if trained else "")
+
 
 # the constructor arguments that make an ensemble: jobs agreeing on them (and on the dataset) share one
 ENSEMBLE_KEYS = ("n_models", "n_init_models", "dynamics_kwargs")
