@@ -21,7 +21,7 @@ from sb3_modap import MoDAP
 from sb3_modap.benchmark import build_suite, parse_sweep, run_suite, write_reports
 from sb3_modap.benchmark.__main__ import main
 from sb3_modap.benchmark.job import saves_model_buffer
-from sb3_modap.benchmark.report import data_level_rows, dataset_scores, folder_results
+from sb3_modap.benchmark.report import data_level_rows, dataset_scores, folder_results, with_trained_actor_results
 from sb3_modap.benchmark.spec import resolved_settings
 from sb3_modap.common.data import load_offline_data
 from sb3_modap.common.dynamics import DynamicsEnsemble
@@ -157,6 +157,10 @@ def test_averaged_actor_jobs_evaluate_the_trained_actor_beside_it(dataset, tmp_p
     assert last["trained_actor_mean_return"] != pytest.approx(last["mean_return"], abs=1e-6)
     table = open(write_reports([result], str(tmp_path))[0]).read()
     assert "frozen models (none), trained actor" in table and "frozen models (none) |" in table
+    listed = with_trained_actor_results([result])
+    assert [r["method"] for r in listed] == ["none", "none:trained-actor"]
+    assert listed[1]["final_return"] == last["trained_actor_mean_return"]
+    assert [r["method"] for r in with_trained_actor_results(listed)] == ["none", "none:trained-actor"]  # once
 
 
 def test_failure_isolation_and_shared_ensemble(dataset, tmp_path, monkeypatch, capsys):

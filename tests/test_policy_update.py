@@ -168,8 +168,8 @@ def _actor_vector(actor: th.nn.Module) -> th.Tensor:
 
 def test_averaged_actor_acts_while_the_trained_one_trains_as_without_it(tmp_path):
     """``actor_average_tau``: training (the trained actor's weights) is the same as without it; ``predict`` acts with
-    the Polyak average, which lags the trained actor; save/load keeps it, and a zip saved without it starts it from
-    the loaded actor."""
+    the average, which lags the trained actor; save/load keeps it, a zip saved without it starts it from the loaded
+    actor, and loading with 0 acts with the trained actor."""
     models = {}
     for tau in (0.0, 0.05):
         models[tau] = MoDAP(
@@ -184,15 +184,48 @@ def test_averaged_actor_acts_while_the_trained_one_trains_as_without_it(tmp_path
     assert lag > 1e-3 * _actor_vector(averaged.actor).norm()
     obs = np.random.default_rng(0).uniform(-1, 1, size=(4, 3)).astype(np.float32)
     acted = averaged.predict(obs, deterministic=True)[0]
-    assert not np.allclose(acted, plain.predict(obs, deterministic=True)[0], atol=1e-5)
+    trained_acts = plain.predict(obs, deterministic=True)[0]
+    assert not np.allclose(acted, trained_acts, atol=1e-5)
+    with averaged.policy.trained_actor_acting():
+        np.testing.assert_allclose(averaged.predict(obs, deterministic=True)[0], trained_acts, rtol=0, atol=1e-6)
 
     averaged.save(tmp_path / "averaged.zip")
     loaded = MoDAP.load(tmp_path / "averaged.zip", device="cpu")
     assert loaded.actor_average_tau == 0.05
     np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], acted, rtol=0, atol=1e-6)
+    without = MoDAP.load(tmp_path / "averaged.zip", device="cpu", actor_average_tau=0.0)
+    assert without.policy.actor_average is None
+    np.testing.assert_allclose(without.predict(obs, deterministic=True)[0], trained_acts, rtol=0, atol=1e-6)
+    plain.set_parameters(str(tmp_path / "averaged.zip"))  # a plain model takes an averaged zip's trained actor
+    np.testing.assert_allclose(plain.predict(obs, deterministic=True)[0], trained_acts, rtol=0, atol=1e-6)
 
     plain.save(tmp_path / "plain.zip")
     started = MoDAP.load(tmp_path / "plain.zip", device="cpu", actor_average_tau=0.05)
     th.testing.assert_close(_actor_vector(started.policy.actor_average), _actor_vector(plain.actor), rtol=0, atol=0)
+    plain.actor_average_tau = 0.05  # set after construction: the next predict keeps an average, from the trained actor
+    np.testing.assert_allclose(plain.predict(obs, deterministic=True)[0], trained_acts, rtol=0, atol=1e-6)
+    assert plain.policy.actor_average is not None
     with pytest.raises(ValueError, match="actor_average_tau"):
         MoDAP("MlpGruPolicy", "Pendulum-v1", actor_average_tau=1.5)
+    with pytest.raises(ValueError, match="actor_average_tau"):
+        MoDAP("MlpGruPolicy", "Pendulum-v1", policy_kwargs=dict(keep_actor_average=True))
+
+
+def test_averaged_actor_is_the_plain_mean_until_one_over_tau_updates():
+    """Before ``1 / tau`` updates the average is the mean of the actors after each update so far (no weight left on
+    the initial actor); tau=1 acts with the trained actor."""
+    model = MoDAP(
+        "MlpGruPolicy", "Pendulum-v1", seed=0, device="cpu", diversity_regularizer=None, actor_average_tau=1e-4, **TINY,
+        policy_kwargs=dict(net_arch=[16], gru_hidden_size=8),
+    )  # fmt: skip
+    model.learn(25)
+    n_before, mean_before = model._n_updates, _actor_vector(model.policy.actor_average)
+    actors = []
+    for _ in range(4):
+        model.train(1, batch_size=16)
+        actors.append(_actor_vector(model.actor))
+    expected = (n_before * mean_before + sum(actors)) / (n_before + len(actors))
+    th.testing.assert_close(_actor_vector(model.policy.actor_average), expected, rtol=1e-5, atol=1e-6)
+    model.actor_average_tau = 1.0
+    model.train(1, batch_size=16)
+    th.testing.assert_close(_actor_vector(model.policy.actor_average), _actor_vector(model.actor), rtol=0, atol=0)

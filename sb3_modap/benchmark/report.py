@@ -68,14 +68,17 @@ def with_trained_actor_results(results: list[dict[str, Any]]) -> list[dict[str, 
     :param results: the job results
     :return: the results, then the trained actors' (none for jobs without an averaged actor)
     """
-    trained = []
+    trained, derived = [], {result["job_id"] for result in results if result.get("method", "").endswith(TRAINED_ACTOR_SUFFIX)}
     for result in results:
         curve = result.get("curve") or []
         if result.get("status") != "done" or not curve or "trained_actor_mean_return" not in curve[-1]:
             continue
+        if result.get("method", "").endswith(TRAINED_ACTOR_SUFFIX) or result.get("job_id") in derived:
+            continue  # already the trained actor's, or listed with it
         points = [
-            {**point, "mean_return": point["trained_actor_mean_return"],
-             "normalized_score": point.get("trained_actor_normalized_score")}
+            {key: value for key, value in point.items() if not key.startswith("trained_actor_")}
+            | {"mean_return": point["trained_actor_mean_return"],
+               "normalized_score": point.get("trained_actor_normalized_score")}
             for point in curve if "trained_actor_mean_return" in point
         ]  # fmt: skip
         trained.append({

@@ -14,6 +14,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update
 
 from sb3_modap.common.buffers import SegmentBuffer, concat_segments, masked_mean
+from sb3_modap.common.checks import as_float
 from sb3_modap.common.dynamics import DynamicsEnsemble
 from sb3_modap.common.offline_algorithm import OfflineAlgorithm
 from sb3_modap.common.recurrent.buffers import OfflineSegmentBuffer
@@ -103,9 +104,11 @@ class MoDAP(OfflineAlgorithm):
         ``train/bc_warmup_nll``. It counts the model's updates over its whole life (a loaded model past it does not
         warm up again); rollouts and model updates run during it as usual; 0 (default) for none
     :param actor_average_tau: Polyak weight of each gradient step's actor in an averaged actor that ``predict`` acts
-        with (an exponential moving average of the actor's weights over about ``1 / actor_average_tau`` steps, as
-        Diffusion-QL evaluates its EMA actor): the rollouts and the losses use the trained actor, so training is
-        unchanged; 0 (default) acts with the trained actor
+        with: an exponential moving average of the actor's weights over about ``1 / actor_average_tau`` updates (as
+        Diffusion-QL evaluates its EMA actor), the plain mean of the actors so far during the first ``1 /
+        actor_average_tau`` (so no pull towards the initial weights). The rollouts, the losses and
+        ``OfflineEvalCallback``'s diagnostics use the trained actor, so training is unchanged; 0 (default) acts with
+        the trained actor. Needs a policy with ``set_actor_average`` (``MlpGruPolicy``)
     :param uncertainty_penalty: MAPLE/MOPO reward penalty coefficient (0 for MoDAP, 0.25 for MAPLE's D4RL default)
     :param uncertainty_normalization: ``"data"`` divides the penalty's uncertainty by its mean over the dataset's
         transitions, measured at each rollout (Neubay's normalisation): ``uncertainty_penalty`` is then the reward
@@ -283,11 +286,12 @@ class MoDAP(OfflineAlgorithm):
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         assert self.observation_space is not None and self.action_space is not None
-        # the averaged actor only when asked for: a custom policy class need not know the argument
-        average = dict(average_actor=True) if self.actor_average_tau > 0 else {}
+        if "keep_actor_average" in self.policy_kwargs:
+            raise ValueError("Set MoDAP's actor_average_tau instead of policy_kwargs['keep_actor_average']")
         self.policy = self.policy_class(  # type: ignore[assignment]
-            self.observation_space, self.action_space, self.lr_schedule, **{**self.policy_kwargs, **average}
+            self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs
         ).to(self.device)
+        self._sync_actor_average()  # before a zip's parameters load: they may hold one
         self._create_aliases()
         self.target_entropy, self.log_ent_coef, self.ent_coef_optimizer, self.ent_coef_tensor = make_entropy_coefficient(
             self.ent_coef, self.target_entropy, self.action_space, self.device, self.lr_schedule(1)
@@ -316,6 +320,31 @@ class MoDAP(OfflineAlgorithm):
             )
         self.n_models, self.n_init_models = kwargs.pop("n_models"), kwargs.pop("n_init_models")
         self.dynamics_kwargs = {key: value for key, value in kwargs.items() if key not in ("obs_dim", "action_dim")}
+
+    def _sync_actor_average(self) -> RecurrentActor | None:
+        """The policy's averaged actor as ``actor_average_tau`` asks (also after it changed): kept, a copy of the
+        trained actor where there was none, or dropped at 0."""
+        tau = as_float("actor_average_tau", self.actor_average_tau, 0.0, 1.0, False, False)
+        set_average = getattr(self.policy, "set_actor_average", None)
+        if set_average is None:
+            if tau > 0:
+                raise TypeError(
+                    "actor_average_tau needs a policy with set_actor_average (MlpGruPolicy's), got "
+                    f"{type(self.policy).__name__}"
+                )
+            return None
+        set_average(tau > 0)
+        return self.policy.actor_average
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        self._sync_actor_average()
+        return super().predict(observation, state, episode_start, deterministic)
 
     def _create_aliases(self) -> None:
         self.actor = self.policy.actor
@@ -374,7 +403,7 @@ class MoDAP(OfflineAlgorithm):
         names = ("actor_loss", "critic_loss", "ent_coef", "ent_coef_loss", "actor_bc_loss", "bc_warmup_nll")
         stats: dict[str, list[th.Tensor]] = {name: [] for name in names}
         actor_bc_coef = self.actor_bc_coef
-        actor_average = self.policy.actor_average if self.actor_average_tau > 0 else None
+        actor_average = self._sync_actor_average()
         for _ in range(gradient_steps):
             n_real = self._n_real(batch_size)
             batch = self._sample_batch(batch_size)
@@ -432,7 +461,9 @@ class MoDAP(OfflineAlgorithm):
                 param.grad = grad
             self.actor.optimizer.step()
             if actor_average is not None:
-                polyak_update(self.actor.parameters(), actor_average.parameters(), self.actor_average_tau)
+                # the mean of all actors so far until 1 / tau updates, then the moving average: no pull to the init
+                weight = max(self.actor_average_tau, 1.0 / (self._n_updates + 1))
+                polyak_update(self.actor.parameters(), actor_average.parameters(), weight)
 
             self._n_updates += 1
             self._watch_losses(actor_loss=actor_loss, critic_loss=critic_loss)  # on the device: no synchronisation

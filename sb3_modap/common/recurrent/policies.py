@@ -160,8 +160,8 @@ class MlpGruPolicy(BasePolicy):
     :param n_critics: number of critics
     :param optimizer_class: optimizer of the actor and the critics
     :param optimizer_kwargs: its keyword arguments, except the learning rate
-    :param average_actor: keep ``actor_average``, a Polyak average of the actor's weights that :meth:`predict` acts
-        with (the algorithm updates it; rollouts and the losses use ``actor``)
+    :param keep_actor_average: keep ``actor_average``, an average of the actor's weights that :meth:`predict` acts
+        with (the algorithm updates it, :meth:`set_actor_average`; rollouts and the losses use ``actor``)
     """
 
     actor: RecurrentActor
@@ -182,7 +182,7 @@ class MlpGruPolicy(BasePolicy):
         n_critics: int = 2,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
-        average_actor: bool = False,
+        keep_actor_average: bool = False,
     ):
         super().__init__(
             observation_space,
@@ -203,8 +203,9 @@ class MlpGruPolicy(BasePolicy):
         self.obs_dim = int(np.prod(observation_space.shape))
         self.action_dim = int(np.prod(action_space.shape))
         self._actor_arch, self._critic_arch = actor_arch, critic_arch
-        self.average_actor = bool(average_actor)
         self._build(lr_schedule)
+        self._acting_with_trained_actor = False
+        self.set_actor_average(keep_actor_average)
 
     def _encoder(self) -> GruEncoder:
         return GruEncoder(self.obs_dim, self.action_dim, self.gru_hidden_size)
@@ -244,9 +245,6 @@ class MlpGruPolicy(BasePolicy):
         # protocol's sizes (benchmarks/update_profile.py); optimizer_kwargs=dict(fused=True) chooses it
         kwargs = self.optimizer_kwargs
         self.actor = self.make_actor()
-        self.actor_average = None
-        if self.average_actor:  # a copy, not a new actor: drawing new weights would move the random streams
-            self.actor_average = copy.deepcopy(self.actor).requires_grad_(False).train(False)
         self.actor.optimizer = self.optimizer_class(self.actor.parameters(), lr=lr_schedule(1), **kwargs)  # type: ignore[call-arg]
         self.critic = self.make_critic()
         self.critic_target = self.make_critic()
@@ -255,26 +253,44 @@ class MlpGruPolicy(BasePolicy):
         self.critic.optimizer = self.optimizer_class(self.critic.parameters(), lr=lr_schedule(1), **kwargs)  # type: ignore[call-arg]
         self.critic_target.train(False)
 
+    def set_actor_average(self, keep: bool) -> None:
+        """
+        Keep an averaged actor (a copy of the trained actor when there is none yet) or drop it.
+
+        :param keep: whether :meth:`predict` acts with an averaged actor
+        """
+        if not keep:
+            self.actor_average = None
+        elif getattr(self, "actor_average", None) is None:
+            # a copy, not a new actor: drawing new weights would move the random streams
+            self.actor_average = copy.deepcopy(self.actor).requires_grad_(False).train(False)
+            del self.actor_average.optimizer
+
     @property
     def acting_actor(self) -> RecurrentActor:
         """The actor :meth:`predict` acts with: the averaged one if kept, else the trained one."""
-        return self.actor if self.actor_average is None else self.actor_average
+        if self.actor_average is None or self._acting_with_trained_actor:
+            return self.actor
+        return self.actor_average
 
     @contextlib.contextmanager
     def trained_actor_acting(self) -> Iterator[None]:
         """Within it, :meth:`predict` acts with the trained actor, also when an averaged one is kept (to compare them)."""
-        average, self.actor_average = self.actor_average, None
+        previous, self._acting_with_trained_actor = self._acting_with_trained_actor, True
         try:
             yield
         finally:
-            self.actor_average = average
+            self._acting_with_trained_actor = previous
 
     def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False) -> Any:
-        # a policy saved without the averaged actor (before it existed, or with average_actor=False): it starts
-        # from the loaded actor, as it does at construction
-        if self.actor_average is not None and not any(key.startswith("actor_average.") for key in state_dict):
+        # an averaged actor kept where the saved policy had none (saved before it existed, or without it) starts from
+        # the loaded actor, as it does at construction; a saved one not kept is dropped (acting with the trained actor)
+        saved_average = any(key.startswith("actor_average.") for key in state_dict)
+        if self.actor_average is not None and not saved_average:
             actor = {key.removeprefix("actor."): value for key, value in state_dict.items() if key.startswith("actor.")}
             state_dict = {**state_dict, **{f"actor_average.{key}": value for key, value in actor.items()}}
+        elif self.actor_average is None and saved_average:
+            state_dict = {key: value for key, value in state_dict.items() if not key.startswith("actor_average.")}
         return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -290,7 +306,7 @@ class MlpGruPolicy(BasePolicy):
                 lr_schedule=self._dummy_schedule,
                 optimizer_class=self.optimizer_class,
                 optimizer_kwargs=self.optimizer_kwargs,
-                average_actor=self.average_actor,
+                keep_actor_average=self.actor_average is not None,
             )
         )
         for key in ("features_extractor_class", "features_extractor_kwargs", "normalize_images", "squash_output"):
