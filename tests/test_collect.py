@@ -8,6 +8,7 @@ import gymnasium as gym
 import minari
 import numpy as np
 import pytest
+import torch as th
 from sb3_contrib import RecurrentPPO
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.save_util import load_from_pkl
@@ -316,66 +317,110 @@ def test_embedded_dataset(tmp_path, monkeypatch):
     assert behaviour_return > random_return + 200
 
 
-def test_d4rl_recipe_resumes_after_interruption(tmp_path, monkeypatch, expert_above_random):
-    """A run killed after its second checkpoint goes on from it: the checkpoint grid, the replay buffer and the
-    medium-replay dataset are those of one run of the full length, the cut episode stored as a truncation."""
-    settings = dict(
-        train_steps=450,
-        n_steps=200,
-        checkpoint_freq=150,
-        n_eval_episodes=1,
-        n_trajectories=(),
-        datasets=("medium-replay",),
-        save_dir=tmp_path,
-        medium_fraction=2.0,  # never reached: the medium checkpoint is the best one, the replay buffer's length varies
-        sac_kwargs=dict(policy_kwargs=dict(net_arch=[8]), learning_starts=50, batch_size=32),
-        verbose=0,
-    )
+RECIPE_RESUME_SETTINGS = dict(
+    train_steps=450,
+    n_steps=200,
+    checkpoint_freq=150,
+    n_eval_episodes=1,
+    n_trajectories=(),
+    datasets=("medium-replay",),
+    medium_fraction=2.0,  # never reached: the medium checkpoint is the best one, the replay buffer's length varies
+    sac_kwargs=dict(policy_kwargs=dict(net_arch=[8]), learning_starts=50, batch_size=32),
+    verbose=0,
+)
+BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+
+
+def kill_recipe_at(monkeypatch, timesteps, env_id, prefix, save_dir, **overrides):
+    """Run the recipe until its checkpoint at ``timesteps``, then raise as a kill would; return the training state."""
     on_rollout_end = recipe._CheckpointEvaluation._on_rollout_end
 
-    def killed_at_300(self):
+    def killed(self):
         on_rollout_end(self)
-        if self.num_timesteps == 300:
+        if self.num_timesteps == timesteps:
             raise KeyboardInterrupt("killed")
 
-    monkeypatch.setattr(recipe._CheckpointEvaluation, "_on_rollout_end", killed_at_300)
-    with pytest.raises(KeyboardInterrupt):
-        d4rl_recipe("Pendulum-v1", "test/resumed", **settings)
-    state = json.loads((tmp_path / "training.json").read_text())
-    assert state["timesteps"] == 300 and [c["timesteps"] for c in state["checkpoints"]] == [150, 300]
-    assert not minari.list_local_datasets(prefix="test/resumed")
+    with monkeypatch.context() as patch:
+        patch.setattr(recipe._CheckpointEvaluation, "_on_rollout_end", killed)
+        with pytest.raises(KeyboardInterrupt):
+            d4rl_recipe(env_id, prefix, save_dir=save_dir, **{**RECIPE_RESUME_SETTINGS, **overrides})
+    return json.loads((save_dir / "training.json").read_text())
 
-    monkeypatch.setattr(recipe._CheckpointEvaluation, "_on_rollout_end", on_rollout_end)
+
+def final_buffer(save_dir):
+    buffers = sorted((save_dir / "checkpoints").glob("replay_buffer_*_steps.pkl"))
+    assert len(buffers) == 1  # older ones were removed
+    return load_from_pkl(buffers[0])
+
+
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", "InvertedPendulum-v5"])
+def test_d4rl_recipe_resumes_exactly_after_interruption(tmp_path, monkeypatch, expert_above_random, env_id):
+    """A run killed mid-episode after its second checkpoint goes on from it as the uninterrupted run would have: the
+    same replay buffer, weights, optimiser states, evaluations and datasets (Pendulum: one 200-step episode cut at
+    300; InvertedPendulum: MuJoCo, many short episodes)."""
     with pytest.warns(UserWarning, match="No checkpoint reached"):
-        datasets = d4rl_recipe("Pendulum-v1", "test/resumed", **settings)
+        whole = d4rl_recipe(env_id, f"test/{env_id}-whole", save_dir=tmp_path / "whole", **RECIPE_RESUME_SETTINGS)
+    state = kill_recipe_at(monkeypatch, 300, env_id, f"test/{env_id}-resumed", tmp_path / "killed")
+    assert state["timesteps"] == 300 and [c["timesteps"] for c in state["checkpoints"]] == [150, 300]
+    assert not minari.list_local_datasets(prefix=f"test/{env_id}-resumed")
+    with pytest.warns(UserWarning, match="No checkpoint reached") as caught:
+        resumed = d4rl_recipe(env_id, f"test/{env_id}-resumed", save_dir=tmp_path / "killed", **RECIPE_RESUME_SETTINGS)
+    assert not [w for w in caught if "not exactly" in str(w.message)]
+
+    summaries = [json.loads((tmp_path / name / "recipe.json").read_text()) for name in ("whole", "killed")]
+    assert [c["timesteps"] for c in summaries[1]["checkpoints"]] == [150, 300, 450]
+    assert [c["mean_return"] for c in summaries[1]["checkpoints"]] == [c["mean_return"] for c in summaries[0]["checkpoints"]]
+    # the first two evaluations are the interrupted run's, kept, not redone
+    assert [c["mean_return"] for c in summaries[1]["checkpoints"][:2]] == [c["mean_return"] for c in state["checkpoints"]]
+    buffers = [final_buffer(tmp_path / name) for name in ("whole", "killed")]
+    for field in BUFFER_FIELDS:
+        np.testing.assert_array_equal(getattr(buffers[1], field), getattr(buffers[0], field), err_msg=field)
+    experts = [SAC.load(tmp_path / name / "expert.zip") for name in ("whole", "killed")]
+    assert experts[1]._n_updates == experts[0]._n_updates
+    for key, value in experts[0].policy.state_dict().items():
+        assert th.equal(experts[1].policy.state_dict()[key], value), key
+    for optimizer in ("actor", "critic"):
+        moments = [getattr(e, optimizer).optimizer.state_dict()["state"][0]["exp_avg"] for e in experts]
+        assert th.equal(moments[0], moments[1])
+    assert th.equal(experts[0].log_ent_coef, experts[1].log_ent_coef)
+    medium_replay = [d["medium-replay"] for d in (whole, resumed)]
+    check_episodes(medium_replay[1], summaries[1]["medium_checkpoint"]["timesteps"])
+    for episode, reference in zip(medium_replay[1].iterate_episodes(), medium_replay[0].iterate_episodes(), strict=True):
+        np.testing.assert_array_equal(episode.observations, reference.observations)
+        np.testing.assert_array_equal(episode.truncations, reference.truncations)
+
+
+def test_d4rl_recipe_resume_without_training_state(tmp_path, monkeypatch, expert_above_random):
+    """A checkpoint without the generators and episode (0.2.0's) resumes with a warning, the cut episode stored as a
+    truncation and the env restarted; a finished run trains nothing more; a larger budget and other settings."""
+    state = kill_recipe_at(monkeypatch, 300, "Pendulum-v1", "test/resumed", tmp_path)
+    last = state["checkpoints"][-1]
+    Path(last.pop("training_state")).unlink()
+    (tmp_path / "training.json").write_text(json.dumps(state))
+    with pytest.warns(UserWarning, match="not exactly as the uninterrupted run") as caught:
+        datasets = d4rl_recipe("Pendulum-v1", "test/resumed", save_dir=tmp_path, **RECIPE_RESUME_SETTINGS)
+    assert any("No checkpoint reached" in str(w.message) for w in caught)
     summary = json.loads((tmp_path / "recipe.json").read_text())
-    assert [c["timesteps"] for c in summary["checkpoints"]] == [150, 300, 450]
-    # The first two evaluations are the interrupted run's, kept, not redone.
-    assert [c["mean_return"] for c in summary["checkpoints"][:2]] == [c["mean_return"] for c in state["checkpoints"]]
-    medium_steps = summary["medium_checkpoint"]["timesteps"]
-    check_episodes(datasets["medium-replay"], medium_steps)
-    # the run's own replay buffer: Pendulum's 200-step episodes, cut by the interruption at step 300 and restarted
+    check_episodes(datasets["medium-replay"], summary["medium_checkpoint"]["timesteps"])
     state = json.loads((tmp_path / "training.json").read_text())
     assert state["finished"] and state["trained_steps"] == 450
-    buffers = sorted((tmp_path / "checkpoints").glob("replay_buffer_*_steps.pkl"))
-    assert [path.name for path in buffers] == ["replay_buffer_450_steps.pkl"]  # older ones were removed
-    buffer = load_from_pkl(buffers[0])
-    episodes = replay_buffer_episodes(buffer, 450, SAC.load(tmp_path / "expert.zip").policy)
+    episodes = replay_buffer_episodes(final_buffer(tmp_path), 450, SAC.load(tmp_path / "expert.zip").policy)
     assert [len(e) for e in episodes] == [200, 100, 150] and bool(episodes[1].truncations[-1])
     assert not np.allclose(episodes[2].observations[0], episodes[1].observations[-1])
     # a rerun of a finished run trains nothing more: its expert is the same file
     before = (tmp_path / "expert.zip").read_bytes()
-    with pytest.warns(UserWarning, match="No checkpoint reached"):
-        d4rl_recipe("Pendulum-v1", "test/resumed-again", **settings)
+    with pytest.warns(UserWarning, match="No checkpoint reached") as caught:
+        d4rl_recipe("Pendulum-v1", "test/resumed-again", save_dir=tmp_path, **RECIPE_RESUME_SETTINGS)
+    assert not [w for w in caught if "not exactly" in str(w.message)]
     assert (tmp_path / "expert.zip").read_bytes() == before
     # a larger budget goes on from the last checkpoint, in a replay buffer grown to it
     with pytest.warns(UserWarning, match="No checkpoint reached"):
-        d4rl_recipe("Pendulum-v1", "test/resumed-longer", **{**settings, "train_steps": 600})
+        d4rl_recipe("Pendulum-v1", "test/resumed-longer", save_dir=tmp_path, **{**RECIPE_RESUME_SETTINGS, "train_steps": 600})
     longer = json.loads((tmp_path / "training.json").read_text())
     assert [c["timesteps"] for c in longer["checkpoints"]] == [150, 300, 450, 600] and longer["trained_steps"] == 600
 
     with pytest.raises(ValueError, match="other settings"):
-        d4rl_recipe("Pendulum-v1", "test/resumed-other", **{**settings, "seed": 1})
+        d4rl_recipe("Pendulum-v1", "test/resumed-other", save_dir=tmp_path, **{**RECIPE_RESUME_SETTINGS, "seed": 1})
 
 
 def test_d4rl_recipe_stops_at_medium(tmp_path, expert_above_random):

@@ -18,11 +18,12 @@ from gymnasium import spaces
 from minari.data_collector import EpisodeBuffer
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.save_util import save_to_pkl
+from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.utils import set_random_seed
 
 from sb3_modap.common.d4rl import MEDIUM_FRACTION, RECIPE_DATASETS
 from sb3_modap.common.env_ids import env_id_of
+from sb3_modap.common.exact_resume import EpisodeStartRecorder, restore_training_state, training_state
 from sb3_modap.common.save_util import atomic_path
 from sb3_modap.datasets.episodes import evaluate_returns, make_env, replay_buffer_episodes, run_episodes
 from sb3_modap.datasets.writing import check_dataset_id, resolve_ref_scores, write_dataset
@@ -39,6 +40,15 @@ def _buffer_name(timesteps: int) -> str:
     return f"replay_buffer_{timesteps}_steps.pkl"
 
 
+def _training_state_name(timesteps: int) -> str:
+    return f"training_state_{timesteps}_steps.pkl"
+
+
+def _make_training_env(env_id: str) -> gym.Env:
+    """The env SAC trains in: recording its episodes' starts, so that a resumed run can rebuild the cut one."""
+    return EpisodeStartRecorder(make_env(env_id))
+
+
 def _json_safe(value: Any) -> Any:
     """``value`` as JSON keeps it (tuples as lists, classes as their repr): how settings are stored and compared."""
     return json.loads(json.dumps(value, default=repr))
@@ -48,8 +58,10 @@ class _CheckpointEvaluation(BaseCallback):
     """
     Every ``freq`` steps, save the model and its replay buffer (atomically) and evaluate the model on fixed starts.
 
-    What it has seen is kept in ``save_dir/training.json`` so that an interrupted run resumes from its last checkpoint.
-    With ``stop_fraction``, training stops at the first checkpoint whose normalised mean return reaches it.
+    What it has seen is kept in ``save_dir/training.json`` so that an interrupted run resumes from its last checkpoint,
+    with the generators and the env's episode of :func:`training_state`; ``pending_gradient_steps`` are those that
+    the checkpoint resumed from still owes (SB3 trains after a rollout ends). With ``stop_fraction``, training stops at
+    the first checkpoint whose normalised mean return reaches it.
     """
 
     def __init__(
@@ -65,8 +77,10 @@ class _CheckpointEvaluation(BaseCallback):
         stop_fraction: float | None = None,
         refs: tuple[float, float] | None = None,
         run_settings: dict[str, Any] | None = None,
+        pending_gradient_steps: int = 0,
     ) -> None:
         super().__init__(verbose)
+        self.pending_gradient_steps = pending_gradient_steps
         self.eval_env = eval_env
         self.freq = freq
         self.save_dir = save_dir
@@ -82,6 +96,13 @@ class _CheckpointEvaluation(BaseCallback):
         # a run interrupted right after its medium checkpoint stops at once when resumed
         reached = self.checkpoints[-1].get("normalized", -np.inf) if self.checkpoints else -np.inf
         self.stop = stop_fraction is not None and reached >= stop_fraction
+
+    def _on_training_start(self) -> None:
+        # the gradient steps the uninterrupted run took right after the checkpoint's rollout
+        if self.pending_gradient_steps > 0:
+            assert isinstance(self.model, SAC)
+            self.model.train(gradient_steps=self.pending_gradient_steps, batch_size=self.model.batch_size)
+            self.pending_gradient_steps = 0
 
     def _on_step(self) -> bool:
         return not self.stop
@@ -102,17 +123,27 @@ class _CheckpointEvaluation(BaseCallback):
             save_to_pkl(tmp, self.model.replay_buffer)
         returns = evaluate_returns(self.eval_env, self.model, self.n_eval_episodes, self.deterministic, self.seed)
         mean_return = float(returns.mean())
+        # taken after the evaluation, and with the gradient steps SB3 takes next, so that a resumed run goes on exactly
+        learning = self.num_timesteps > self.model.learning_starts
+        gradient_steps = self.model.gradient_steps
+        if gradient_steps < 0:
+            gradient_steps = self.locals["num_collected_steps"] * self.training_env.num_envs
+        resume_path = checkpoint_dir / _training_state_name(self.num_timesteps)
+        with atomic_path(resume_path, "the SAC run's generators and episode") as tmp:
+            save_to_pkl(tmp, training_state(self.model, gradient_steps if learning else 0))
         checkpoint: dict[str, Any] = {
-            "timesteps": self.num_timesteps, "path": str(path), "replay_buffer": str(buffer), "mean_return": mean_return
+            "timesteps": self.num_timesteps, "path": str(path), "replay_buffer": str(buffer),
+            "training_state": str(resume_path), "mean_return": mean_return,
         }  # fmt: skip
         if self.refs is not None:
             checkpoint["normalized"] = (mean_return - self.refs[0]) / (self.refs[1] - self.refs[0])
         self.checkpoints.append(checkpoint)
         _write_state(self.save_dir, {**self.run_settings, "timesteps": self.num_timesteps, "checkpoints": self.checkpoints})
         # the state names this step's buffer now: older ones are no longer needed (one buffer is all of the run)
-        for old in checkpoint_dir.glob(_buffer_name(0).replace("0", "*")):
-            if old != buffer:
-                old.unlink()
+        for current, name in ((buffer, _buffer_name), (resume_path, _training_state_name)):
+            for old in checkpoint_dir.glob(name(0).replace("0", "*")):
+                if old != current:
+                    old.unlink()
         if self.verbose > 0:
             norm = f" (normalised {checkpoint['normalized']:.3f})" if "normalized" in checkpoint else ""
             print(f"checkpoint {self.num_timesteps} steps: mean return {returns.mean():.1f} +/- {returns.std():.1f}{norm}")
@@ -215,6 +246,8 @@ def _resumable_state(save_dir: Path, run_settings: dict[str, Any]) -> dict[str, 
         return None
     last = state["checkpoints"][-1]
     needed_files = [Path(last["path"]), Path(last.get("replay_buffer", ""))]
+    if "training_state" in last:  # runs of 0.2.0 have none: they resume with the cut episode
+        needed_files.append(Path(last["training_state"]))
     if state.get("finished"):
         needed_files.append(save_dir / "expert.zip")  # used when the budget is not raised
     for needed in needed_files:
@@ -251,8 +284,9 @@ def _train_behaviour(
     state = _resumable_state(save_dir, run_settings)
     # finished with at least this budget: nothing to train (a larger budget goes on from the last checkpoint)
     finished = state is not None and bool(state.get("finished")) and state.get("trained_steps", 0) >= train_steps
+    pending_gradient_steps = 0
     if state is None:
-        model = SAC("MlpPolicy", make_env(env_id), seed=seed, device="cpu", **sac_kwargs)
+        model = SAC("MlpPolicy", _make_training_env(env_id), seed=seed, device="cpu", **sac_kwargs)
         done = 0
     else:
         done = int(state["timesteps"])
@@ -260,7 +294,17 @@ def _train_behaviour(
         # a finished run's final policy is its expert.zip (trained past the last checkpoint when the budget is not on
         # the checkpoint grid); its replay buffer is the last checkpoint's, which holds every medium-replay step
         policy = save_dir / "expert.zip" if finished else Path(last["path"])
-        model = _resume_sac(policy, Path(last["replay_buffer"]), env_id, seed, done, sac_kwargs["buffer_size"])
+        resume_path = None if finished or "training_state" not in last else Path(last["training_state"])
+        model, pending_gradient_steps = _resume_sac(
+            policy,
+            Path(last["replay_buffer"]),
+            resume_path,
+            env_id,
+            seed,
+            done,
+            sac_kwargs["buffer_size"],
+            warn_if_inexact=not finished,
+        )
         if verbose > 0:
             print(f"resuming the SAC run in {save_dir} from its checkpoint at {done} steps")
     callback = _CheckpointEvaluation(
@@ -275,6 +319,7 @@ def _train_behaviour(
         stop_fraction=stop_fraction,
         refs=refs,
         run_settings=run_settings,
+        pending_gradient_steps=pending_gradient_steps,
     )
     if not finished:
         model.learn(
@@ -289,12 +334,28 @@ def _train_behaviour(
     return model, callback.checkpoints
 
 
-def _resume_sac(path: Path, buffer_path: Path, env_id: str, seed: int, done: int, buffer_size: int) -> SAC:
+def _resume_sac(
+    path: Path,
+    buffer_path: Path,
+    state_path: Path | None,
+    env_id: str,
+    seed: int,
+    done: int,
+    buffer_size: int,
+    warn_if_inexact: bool = True,
+) -> tuple[SAC, int]:
     """
     Load the SAC checkpoint at ``path`` with the replay buffer of step ``done``, grown to ``buffer_size`` rows (a
-    larger budget than the interrupted run's); the episode the interruption cut is marked truncated.
+    larger budget than the interrupted run's).
+
+    With the checkpoint's training state at ``state_path``, the interrupted episode is rebuilt and the generators
+    restored, so that the run goes on as the uninterrupted one; otherwise (or if the env does not replay exactly) the
+    episode the interruption cut is marked truncated, the env restarts, and a warning says so.
+
+    :return: the model and the gradient steps it owes before its next rollout
     """
-    model = SAC.load(path, env=make_env(env_id), device="cpu", buffer_size=buffer_size)
+    # force_reset=False keeps the zip's last observation, which the rebuilt episode must reach
+    model = SAC.load(path, env=_make_training_env(env_id), device="cpu", force_reset=False, buffer_size=buffer_size)
     model.load_replay_buffer(buffer_path)
     buffer = model.replay_buffer
     assert buffer is not None
@@ -312,6 +373,19 @@ def _resume_sac(path: Path, buffer_path: Path, env_id: str, seed: int, done: int
             grown[:held] = array[:held]
             setattr(buffer, name, grown)
         buffer.buffer_size, buffer.pos, buffer.full = buffer_size, held, False
+    if state_path is not None:
+        state = load_from_pkl(state_path)
+        why_not = restore_training_state(model, state, done)
+        if why_not is None:
+            return model, int(state["pending_gradient_steps"])
+    else:
+        why_not = "the checkpoint has no training state (made before 0.3.0)"
+    if warn_if_inexact:
+        warnings.warn(
+            f"The SAC run resumes from step {done} but not exactly as the uninterrupted run would have: {why_not}. The"
+            " cut episode is stored as a time-limit truncation and the env restarts.",
+            stacklevel=3,
+        )
     last = (held - 1) % buffer.buffer_size
     if not buffer.dones[last, 0]:
         # The env restarts here: the interrupted episode ends as a time-limit cut (bootstrapped, not a termination).
@@ -319,7 +393,7 @@ def _resume_sac(path: Path, buffer_path: Path, env_id: str, seed: int, done: int
         buffer.timeouts[last, 0] = 1.0
     model._last_obs = None  # type: ignore[assignment]  # learn() then resets the fresh env
     model.set_random_seed(seed + done)
-    return model
+    return model, 0
 
 
 def d4rl_recipe(
@@ -365,9 +439,11 @@ def d4rl_recipe(
     A summary (returns of every checkpoint, the chosen one, reference scores, ids) is written to
     ``save_dir/recipe.json``.
 
-    The run is resumable: every checkpoint saves the SAC model, its replay buffer and ``save_dir/training.json``
-    atomically, and a rerun with the same settings and ``save_dir`` goes on from the last checkpoint (the episode
-    the interruption cut is stored as a time-limit truncation).
+    The run is resumable: every checkpoint saves the SAC model, its replay buffer, its random generators and how to
+    rebuild the env's current episode, and ``save_dir/training.json``, atomically. A rerun with the same settings and
+    ``save_dir`` goes on from the last checkpoint exactly as the uninterrupted run would have (for a deterministic
+    simulator such as MuJoCo); where the episode cannot be rebuilt, a warning says so and the cut episode is stored as
+    a time-limit truncation.
 
     :param env_id: Gymnasium env id with Box observation and action spaces
     :param prefix: namespace of the datasets, e.g. ``local/hopper``
