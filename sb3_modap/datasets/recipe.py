@@ -246,7 +246,7 @@ def _resumable_state(save_dir: Path, run_settings: dict[str, Any]) -> dict[str, 
         return None
     last = state["checkpoints"][-1]
     needed_files = [Path(last["path"]), Path(last.get("replay_buffer", ""))]
-    if "training_state" in last:  # runs of 0.2.0 have none: they resume with the cut episode
+    if "training_state" in last:  # runs of earlier versions have none: they resume with the cut episode
         needed_files.append(Path(last["training_state"]))
     if state.get("finished"):
         needed_files.append(save_dir / "expert.zip")  # used when the budget is not raised
@@ -379,7 +379,7 @@ def _resume_sac(
         if why_not is None:
             return model, int(state["pending_gradient_steps"])
     else:
-        why_not = "the checkpoint has no training state (made before 0.3.0)"
+        why_not = "the checkpoint has no training state (made by an earlier version)"
     if warn_if_inexact:
         warnings.warn(
             f"The SAC run resumes from step {done} but not exactly as the uninterrupted run would have: {why_not}. The"
