@@ -74,6 +74,27 @@ def test_offline_eval_is_reproducible_and_leaves_the_rng_alone(dataset):
     assert set(held_out.evaluate()) == {"td_error", "td_mse"}
 
 
+def test_offline_eval_measures_the_acting_actor(dataset):
+    """With an averaged actor, model_return and initial_value measure it, as predict acts; td_error the critics."""
+    settings = {**TINY, "seed": 2}
+
+    def evaluate(model):
+        callback = OfflineEvalCallback(n_starts=4, horizon=6, seed=3)
+        callback.init_callback(model)
+        return callback
+
+    averaged = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, actor_average_tau=0.5, **settings).learn(20)
+    trained_only = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **settings).learn(20)
+    acting = evaluate(averaged).evaluate()
+    with averaged.policy.trained_actor_acting():
+        trained = evaluate(averaged).evaluate()
+    # training is the same with and without the average, so the trained actor's measures are those of a run without
+    assert trained == evaluate(trained_only).evaluate()
+    assert acting["model_return"] != trained["model_return"]
+    assert acting["initial_value"] != trained["initial_value"]
+    assert acting["td_error"] == trained["td_error"]
+
+
 def test_offline_eval_arguments():
     with pytest.raises(ValueError, match="Unknown metrics"):
         OfflineEvalCallback(metrics=["return"])

@@ -391,8 +391,9 @@ def test_d4rl_recipe_resumes_exactly_after_interruption(tmp_path, monkeypatch, e
 
 
 def test_d4rl_recipe_resume_without_training_state(tmp_path, monkeypatch, expert_above_random):
-    """A checkpoint without the generators and episode (an earlier version's) resumes with a warning, the cut episode stored as a
-    truncation and the env restarted; a finished run trains nothing more; a larger budget and other settings."""
+    """A checkpoint without the generators and episode (an earlier version's) resumes with a warning, the cut episode
+    stored as a truncation and the env restarted; a finished run trains nothing more; a larger budget and other
+    settings."""
     state = kill_recipe_at(monkeypatch, 300, "Pendulum-v1", "test/resumed", tmp_path)
     last = state["checkpoints"][-1]
     Path(last.pop("training_state")).unlink()

@@ -35,6 +35,9 @@ class OfflineEvalCallback(BaseCallback):
     """
     Evaluate the policy without a simulator, every ``eval_freq`` gradient steps, logged under ``offline_eval/``.
 
+    ``model_return`` and ``initial_value`` measure the actor that ``predict`` acts with (the averaged one of
+    ``actor_average_tau > 0``), ``td_error`` the critics against the soft target they train on.
+
     - ``model_return``: the return of the policy in the elite models, rolled out for ``horizon`` steps from episode
       start states of the dataset (``offline_eval/model_return``, its normalised score ``model_normalized_score``
       when the dataset has reference scores, ``model_discounted_return`` and ``model_episode_length``);
@@ -128,6 +131,7 @@ class OfflineEvalCallback(BaseCallback):
             termination,
             obs_clip_margin=getattr(model, "obs_clip_margin", 0.1),
             generator=self._generator(),
+            actor=model.policy.acting_actor,
         )
         rewards = segments.rewards * segments.masks  # (n_starts, horizon)
         discounts = model.gamma ** th.arange(horizon, device=rewards.device, dtype=rewards.dtype)
@@ -152,9 +156,10 @@ class OfflineEvalCallback(BaseCallback):
         policy.set_training_mode(False)
         start = self._start_segments()
         obs, previous = start.observations[:, :1], start.previous_actions.unsqueeze(1)
-        actor_latent = policy.actor.encoder(obs, previous, start.actor_hidden)
+        actor = policy.acting_actor
+        actor_latent = actor.encoder(obs, previous, start.actor_hidden)
         critic_latent = policy.critic.encoder(obs, previous, start.critic_hidden)
-        actions, _ = policy.actor.action_log_prob(obs, actor_latent)
+        actions, _ = actor.action_log_prob(obs, actor_latent)
         values = policy.critic(obs, critic_latent, actions).min(dim=0).values
         return {"initial_value": float(values.mean())}
 

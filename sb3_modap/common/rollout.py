@@ -8,7 +8,7 @@ import torch as th
 
 from sb3_modap.common.buffers import SegmentBuffer
 from sb3_modap.common.dynamics import DynamicsEnsemble
-from sb3_modap.common.recurrent.policies import MlpGruPolicy
+from sb3_modap.common.recurrent.policies import MlpGruPolicy, RecurrentActor
 from sb3_modap.common.termination import TerminationFn
 from sb3_modap.common.type_aliases import SegmentSamples
 
@@ -52,6 +52,7 @@ def model_rollout(
     horizon: int | None = None,
     uncertainty_scale: float | th.Tensor = 1.0,
     max_uncertainty: float | th.Tensor | None = None,
+    actor: RecurrentActor | None = None,
 ) -> tuple[SegmentSamples, dict[str, float]]:
     """
     Roll the current actor out for ``rollout_length`` steps in the elite models, from all start states at once.
@@ -64,7 +65,7 @@ def model_rollout(
     exceeds ``max_uncertainty`` (that step and the later ones have mask 0, TATU's truncation; a segment cut at its
     first step is dropped).
 
-    :param policy: the MoDAP policy (its actor acts, with its GRU carried along)
+    :param policy: the MoDAP policy (its actor acts, with its GRU carried along; its critic's GRU state is carried too)
     :param dynamics: the ensemble
     :param start: start states; only ``observations[:, 0]``, ``previous_actions``, ``actor_hidden`` and
         ``critic_hidden`` are read
@@ -76,6 +77,8 @@ def model_rollout(
         coefficient a multiple of it, Neubay's normalisation; 1: the raw std norm, MOPO's and MAPLE's)
     :param max_uncertainty: stop each rollout at its first step whose uncertainty
         (:meth:`DynamicsEnsemble.penalty_uncertainty`) exceeds this (``None``: never)
+    :param actor: the actor that acts (``None``: ``policy.actor``, the trained one; ``policy.acting_actor`` evaluates
+        what ``predict`` acts with)
     :param generator: torch generator for reproducible sampling
     :param chunk_size: starts rolled out together (``None``: 4096 on CPU, where large activations are slower than
         chunks that stay in cache, all at once on GPU)
@@ -101,7 +104,7 @@ def model_rollout(
         for _ in range(horizon // rollout_length):
             segments, uncertainty, truncated, part, elite = _rollout_chunk(
                 policy, dynamics, part, rollout_length, termination_fn, obs_clip_margin, uncertainty_penalty, generator,
-                elite, uncertainty_scale, max_uncertainty,
+                elite, uncertainty_scale, max_uncertainty, actor or policy.actor,
             )  # fmt: skip
             chunks.append(segments)
             uncertainties.append(uncertainty)
@@ -147,12 +150,14 @@ def _rollout_chunk(
     elite_choice: th.Tensor | None = None,
     uncertainty_scale: float | th.Tensor = 1.0,
     max_uncertainty: float | th.Tensor | None = None,
+    actor: RecurrentActor | None = None,
 ) -> tuple[SegmentSamples, th.Tensor, th.Tensor, SegmentSamples, th.Tensor]:
     """
     :func:`model_rollout` on one chunk of starts (following ``elite_choice``, drawn uniformly when ``None``): the
     segments, the per-step mean uncertainties, the number of rollouts cut, the starts of the segments that follow
-    (last state, last action, both GRU states) and the elite of each start.
+    (last state, last action, both GRU states) and the elite of each start; ``actor`` acts (default ``policy.actor``).
     """
+    actor = actor or policy.actor
     obs = start.observations[:, 0]
     n, device = len(obs), obs.device
     if elite_choice is None:
@@ -163,7 +168,7 @@ def _rollout_chunk(
     uncertainties, truncated = [], th.zeros((), device=device)
     for _ in range(rollout_length):
         critic_hidden = policy.critic.encoder.step(obs, previous, critic_hidden)  # the state a next segment starts from
-        action, hidden = policy.actor.step(obs, previous, hidden)
+        action, hidden = actor.step(obs, previous, hidden)
         env_action = policy.unscale_action_tensor(action)
         step = dynamics.step(obs, env_action, elite_choice, obs_clip_margin, generator)
         reward = step.reward
