@@ -11,6 +11,7 @@ import pytest
 import torch as th
 from sb3_contrib import RecurrentPPO
 from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
 from stable_baselines3.common.save_util import load_from_pkl
 
 from sb3_modap.collect import main
@@ -275,6 +276,20 @@ def test_d4rl_recipe_cli(tmp_path, capsys, expert_above_random):
     assert "--policy" in capsys.readouterr().err
 
 
+def test_recipe_replay_buffer_holds_the_last_rollout():
+    """SAC finishes its last rollout past the budget: the buffer is sized for it, so it never wraps over the first
+    transitions (medium-replay's start)."""
+    assert recipe._overshoot("Pendulum-v1", {}) == 0
+    assert recipe._overshoot("Pendulum-v1", {"train_freq": 7}) == 6
+    assert recipe._overshoot("Pendulum-v1", {"train_freq": [2, "episode"]}) == 400  # JSON's form, 200-step episodes
+    gym.register("test/NoTimeLimitPendulum-v0", entry_point="gymnasium.envs.classic_control:PendulumEnv")
+    try:
+        with pytest.raises(ValueError, match="no time limit"):
+            recipe._overshoot("test/NoTimeLimitPendulum-v0", {"train_freq": (1, "episode")})
+    finally:
+        del gym.registry["test/NoTimeLimitPendulum-v0"]
+
+
 def test_choose_medium():
     checkpoints = [{"timesteps": t, "mean_return": r} for t, r in [(1, -10.0), (2, 40.0), (3, 90.0)]]
     assert _choose_medium(checkpoints, (0.0, 100.0), 1 / 3)[0]["timesteps"] == 2
@@ -331,13 +346,13 @@ RECIPE_RESUME_SETTINGS = dict(
 BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 
 
-def kill_recipe_at(monkeypatch, timesteps, env_id, prefix, save_dir, **overrides):
-    """Run the recipe until its checkpoint at ``timesteps``, then raise as a kill would; return the training state."""
+def kill_recipe_after(monkeypatch, n_checkpoints, env_id, prefix, save_dir, **overrides):
+    """Run the recipe until its ``n_checkpoints``-th checkpoint, then raise as a kill would; return the training state."""
     on_rollout_end = recipe._CheckpointEvaluation._on_rollout_end
 
     def killed(self):
         on_rollout_end(self)
-        if self.num_timesteps == timesteps:
+        if len(self.checkpoints) == n_checkpoints:
             raise KeyboardInterrupt("killed")
 
     with monkeypatch.context() as patch:
@@ -353,22 +368,34 @@ def final_buffer(save_dir):
     return load_from_pkl(buffers[0])
 
 
-@pytest.mark.parametrize("env_id", ["Pendulum-v1", "InvertedPendulum-v5"])
-def test_d4rl_recipe_resumes_exactly_after_interruption(tmp_path, monkeypatch, expert_above_random, env_id):
-    """A run killed mid-episode after its second checkpoint goes on from it as the uninterrupted run would have: the
-    same replay buffer, weights, optimiser states, evaluations and datasets (Pendulum: one 200-step episode cut at
-    300; InvertedPendulum: MuJoCo, many short episodes)."""
+@pytest.mark.parametrize(
+    "env_id, sac_kwargs",
+    [
+        ("Pendulum-v1", {}),  # one 200-step episode cut at 300
+        # MuJoCo, short episodes, a rollout per episode and as many gradient steps: checkpoints at episode ends
+        ("InvertedPendulum-v5", dict(train_freq=(1, "episode"), gradient_steps=-1)),
+        # still warming up with random actions at the kill, with a noise process that carries over the cut
+        ("Pendulum-v1", dict(learning_starts=350, action_noise=OrnsteinUhlenbeckActionNoise(np.zeros(1), np.ones(1)))),
+    ],
+    ids=["pendulum", "mujoco-episodes", "warm-up-ou-noise"],
+)
+def test_d4rl_recipe_resumes_exactly_after_interruption(tmp_path, monkeypatch, expert_above_random, env_id, sac_kwargs):
+    """A run killed after its second checkpoint goes on from it as the uninterrupted run would have: the same replay
+    buffer, weights, optimiser states, evaluations and datasets."""
+    settings = {**RECIPE_RESUME_SETTINGS, "sac_kwargs": {**RECIPE_RESUME_SETTINGS["sac_kwargs"], **sac_kwargs}}
+    prefix = f"test/{env_id}-{len(sac_kwargs)}"
     with pytest.warns(UserWarning, match="No checkpoint reached"):
-        whole = d4rl_recipe(env_id, f"test/{env_id}-whole", save_dir=tmp_path / "whole", **RECIPE_RESUME_SETTINGS)
-    state = kill_recipe_at(monkeypatch, 300, env_id, f"test/{env_id}-resumed", tmp_path / "killed")
-    assert state["timesteps"] == 300 and [c["timesteps"] for c in state["checkpoints"]] == [150, 300]
-    assert not minari.list_local_datasets(prefix=f"test/{env_id}-resumed")
+        whole = d4rl_recipe(env_id, f"{prefix}-whole", save_dir=tmp_path / "whole", **settings)
+    state = kill_recipe_after(monkeypatch, 2, env_id, f"{prefix}-resumed", tmp_path / "killed", **settings)
+    assert len(state["checkpoints"]) == 2
+    assert not minari.list_local_datasets(prefix=f"{prefix}-resumed")
     with pytest.warns(UserWarning, match="No checkpoint reached") as caught:
-        resumed = d4rl_recipe(env_id, f"test/{env_id}-resumed", save_dir=tmp_path / "killed", **RECIPE_RESUME_SETTINGS)
+        resumed = d4rl_recipe(env_id, f"{prefix}-resumed", save_dir=tmp_path / "killed", **settings)
     assert not [w for w in caught if "not exactly" in str(w.message)]
 
     summaries = [json.loads((tmp_path / name / "recipe.json").read_text()) for name in ("whole", "killed")]
-    assert [c["timesteps"] for c in summaries[1]["checkpoints"]] == [150, 300, 450]
+    timesteps = [c["timesteps"] for c in summaries[1]["checkpoints"]]
+    assert timesteps == [c["timesteps"] for c in summaries[0]["checkpoints"]] and len(timesteps) == 3
     assert [c["mean_return"] for c in summaries[1]["checkpoints"]] == [c["mean_return"] for c in summaries[0]["checkpoints"]]
     # the first two evaluations are the interrupted run's, kept, not redone
     assert [c["mean_return"] for c in summaries[1]["checkpoints"][:2]] == [c["mean_return"] for c in state["checkpoints"]]
@@ -394,7 +421,7 @@ def test_d4rl_recipe_resume_without_training_state(tmp_path, monkeypatch, expert
     """A checkpoint without the generators and episode (an earlier version's) resumes with a warning, the cut episode
     stored as a truncation and the env restarted; a finished run trains nothing more; a larger budget and other
     settings."""
-    state = kill_recipe_at(monkeypatch, 300, "Pendulum-v1", "test/resumed", tmp_path)
+    state = kill_recipe_after(monkeypatch, 2, "Pendulum-v1", "test/resumed", tmp_path)
     last = state["checkpoints"][-1]
     Path(last.pop("training_state")).unlink()
     (tmp_path / "training.json").write_text(json.dumps(state))

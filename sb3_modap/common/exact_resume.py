@@ -125,16 +125,25 @@ def restore_training_state(model: OffPolicyAlgorithm, state: dict[str, Any], don
     # the env received the unscaled actions; the buffer holds them in [-1, 1]
     actions = model.policy.unscale_action(buffer.actions[start:done, 0]).astype(model.action_space.dtype)
     for step, action in enumerate(actions):
-        obs, _, terminated, truncated, _ = outer.step(action)
+        obs, reward, terminated, truncated, _ = outer.step(action)
+        row = start + step
         if (terminated or truncated) and step < steps - 1:
             return f"the replayed episode ended after {step + 1} of its {steps} steps"
-    if steps > 0 and not np.array_equal(obs, buffer.next_observations[done - 1, 0]):
-        return "the replayed episode does not reach the buffer's last observation (a stochastic env?)"
+        same_reward = np.float32(reward) == buffer.rewards[row, 0]
+        if not (
+            same_reward
+            and np.array_equal(np.asarray(obs, dtype=buffer.next_observations.dtype), buffer.next_observations[row, 0])
+        ):
+            return f"the replayed episode parts from the replay buffer at its step {step + 1} (a stochastic env?)"
     saved = model._last_obs
     if not isinstance(saved, np.ndarray):
         return "the checkpoint saved no array observation to check the replayed episode against"
     if not np.array_equal(np.asarray(obs).reshape(saved.shape), saved):
         return "the replayed episode does not reach the observation the checkpoint saved"
+    reset_seeds = getattr(model.get_env(), "_reset_seeds", None)
+    if reset_seeds is not None:
+        # SB3's load seeded the env's next reset; the uninterrupted run's first reset had used that seed up
+        reset_seeds()
     th.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])

@@ -77,8 +77,6 @@ def model_rollout(
         coefficient a multiple of it, Neubay's normalisation; 1: the raw std norm, MOPO's and MAPLE's)
     :param max_uncertainty: stop each rollout at its first step whose uncertainty
         (:meth:`DynamicsEnsemble.penalty_uncertainty`) exceeds this (``None``: never)
-    :param actor: the actor that acts (``None``: ``policy.actor``, the trained one; ``policy.acting_actor`` evaluates
-        what ``predict`` acts with)
     :param generator: torch generator for reproducible sampling
     :param chunk_size: starts rolled out together (``None``: 4096 on CPU, where large activations are slower than
         chunks that stay in cache, all at once on GPU)
@@ -87,6 +85,8 @@ def model_rollout(
         actor's and the critic's GRU states and the previous action at its first state: the SAC update is the same,
         but the policy is trained on the states its own closed loop reaches up to ``horizon`` steps from the data.
         Segments that would start after a termination are dropped
+    :param actor: the actor that acts (``None``: ``policy.actor``, the trained one; ``policy.acting_actor`` evaluates
+        what ``predict`` acts with)
     :return: the segments and statistics (``reward_mean``, ``termination_rate``, ``data_reward_mean``, ``reward_gap``,
         ``uncertainty_mean``; with ``max_uncertainty``, ``truncation_rate``: the fraction of starts whose rollout was
         cut; with a longer ``horizon``, ``alive_at_horizon``: the fraction of starts neither terminated nor cut)
@@ -104,7 +104,7 @@ def model_rollout(
         for _ in range(horizon // rollout_length):
             segments, uncertainty, truncated, part, elite = _rollout_chunk(
                 policy, dynamics, part, rollout_length, termination_fn, obs_clip_margin, uncertainty_penalty, generator,
-                elite, uncertainty_scale, max_uncertainty, actor or policy.actor,
+                elite, uncertainty_scale, max_uncertainty, actor if actor is not None else policy.actor,
             )  # fmt: skip
             chunks.append(segments)
             uncertainties.append(uncertainty)
@@ -157,7 +157,7 @@ def _rollout_chunk(
     segments, the per-step mean uncertainties, the number of rollouts cut, the starts of the segments that follow
     (last state, last action, both GRU states) and the elite of each start; ``actor`` acts (default ``policy.actor``).
     """
-    actor = actor or policy.actor
+    actor = actor if actor is not None else policy.actor
     obs = start.observations[:, 0]
     n, device = len(obs), obs.device
     if elite_choice is None:

@@ -18,6 +18,7 @@ from gymnasium import spaces
 from minari.data_collector import EpisodeBuffer
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.utils import set_random_seed
 
@@ -59,9 +60,10 @@ class _CheckpointEvaluation(BaseCallback):
     Every ``freq`` steps, save the model and its replay buffer (atomically) and evaluate the model on fixed starts.
 
     What it has seen is kept in ``save_dir/training.json`` so that an interrupted run resumes from its last checkpoint,
-    with the generators and the env's episode of :func:`training_state`; ``pending_gradient_steps`` are those that
-    the checkpoint resumed from still owes (SB3 trains after a rollout ends). With ``stop_fraction``, training stops at
-    the first checkpoint whose normalised mean return reaches it.
+    with the generators and the env's episode of :func:`training_state`. A resumed run's ``resumed`` holds what
+    ``learn`` would otherwise lose at its start: the gradient steps the checkpoint owes (SB3 trains after a rollout
+    ends) and the zip's action noise (``learn`` resets it). With ``stop_fraction``, training stops at the first
+    checkpoint whose normalised mean return reaches it.
     """
 
     def __init__(
@@ -77,10 +79,10 @@ class _CheckpointEvaluation(BaseCallback):
         stop_fraction: float | None = None,
         refs: tuple[float, float] | None = None,
         run_settings: dict[str, Any] | None = None,
-        pending_gradient_steps: int = 0,
+        resumed: _ResumedRun | None = None,
     ) -> None:
         super().__init__(verbose)
-        self.pending_gradient_steps = pending_gradient_steps
+        self.resumed = resumed
         self.eval_env = eval_env
         self.freq = freq
         self.save_dir = save_dir
@@ -98,11 +100,15 @@ class _CheckpointEvaluation(BaseCallback):
         self.stop = stop_fraction is not None and reached >= stop_fraction
 
     def _on_training_start(self) -> None:
+        if self.resumed is None:
+            return
+        assert isinstance(self.model, SAC)
+        # learn() reset the noise process mid-episode; the uninterrupted run's goes on
+        self.model.action_noise = self.resumed.action_noise
         # the gradient steps the uninterrupted run took right after the checkpoint's rollout
-        if self.pending_gradient_steps > 0:
-            assert isinstance(self.model, SAC)
-            self.model.train(gradient_steps=self.pending_gradient_steps, batch_size=self.model.batch_size)
-            self.pending_gradient_steps = 0
+        if self.resumed.pending_gradient_steps > 0:
+            self.model.train(gradient_steps=self.resumed.pending_gradient_steps, batch_size=self.model.batch_size)
+        self.resumed = None
 
     def _on_step(self) -> bool:
         return not self.stop
@@ -245,9 +251,8 @@ def _resumable_state(save_dir: Path, run_settings: dict[str, Any]) -> dict[str, 
     if not state.get("checkpoints"):
         return None
     last = state["checkpoints"][-1]
+    # (a missing training state only makes the resume inexact, with a warning)
     needed_files = [Path(last["path"]), Path(last.get("replay_buffer", ""))]
-    if "training_state" in last:  # runs of earlier versions have none: they resume with the cut episode
-        needed_files.append(Path(last["training_state"]))
     if state.get("finished"):
         needed_files.append(save_dir / "expert.zip")  # used when the budget is not raised
     for needed in needed_files:
@@ -271,7 +276,9 @@ def _train_behaviour(
     refs: tuple[float, float] | None = None,
 ) -> tuple[SAC, list[dict[str, Any]]]:
     sac_kwargs = copy.deepcopy(dict(sac_kwargs or {}))  # SB3 adds keys to policy_kwargs: never the caller's dict
-    sac_kwargs["buffer_size"] = max(int(sac_kwargs.get("buffer_size", 0)), train_steps)
+    if isinstance(sac_kwargs.get("train_freq"), list):  # JSON's (--sac-kwargs) form of SB3's (n, unit) tuple
+        sac_kwargs["train_freq"] = tuple(sac_kwargs["train_freq"])
+    sac_kwargs["buffer_size"] = max(int(sac_kwargs.get("buffer_size", 0)), train_steps + _overshoot(env_id, sac_kwargs))
     sac_kwargs.setdefault("verbose", 0)
     run_settings = {
         "env_id": env_id,
@@ -284,7 +291,7 @@ def _train_behaviour(
     state = _resumable_state(save_dir, run_settings)
     # finished with at least this budget: nothing to train (a larger budget goes on from the last checkpoint)
     finished = state is not None and bool(state.get("finished")) and state.get("trained_steps", 0) >= train_steps
-    pending_gradient_steps = 0
+    resumed = None
     if state is None:
         model = SAC("MlpPolicy", _make_training_env(env_id), seed=seed, device="cpu", **sac_kwargs)
         done = 0
@@ -294,17 +301,11 @@ def _train_behaviour(
         # a finished run's final policy is its expert.zip (trained past the last checkpoint when the budget is not on
         # the checkpoint grid); its replay buffer is the last checkpoint's, which holds every medium-replay step
         policy = save_dir / "expert.zip" if finished else Path(last["path"])
-        resume_path = None if finished or "training_state" not in last else Path(last["training_state"])
-        model, pending_gradient_steps = _resume_sac(
-            policy,
-            Path(last["replay_buffer"]),
-            resume_path,
-            env_id,
-            seed,
-            done,
-            sac_kwargs["buffer_size"],
-            warn_if_inexact=not finished,
-        )
+        resume_path = Path(last["training_state"]) if "training_state" in last else None
+        model, resumed = _resume_sac(
+            policy, Path(last["replay_buffer"]), resume_path, env_id, seed, done, sac_kwargs["buffer_size"],
+            training_goes_on=not finished,
+        )  # fmt: skip
         if verbose > 0:
             print(f"resuming the SAC run in {save_dir} from its checkpoint at {done} steps")
     callback = _CheckpointEvaluation(
@@ -319,7 +320,7 @@ def _train_behaviour(
         stop_fraction=stop_fraction,
         refs=refs,
         run_settings=run_settings,
-        pending_gradient_steps=pending_gradient_steps,
+        resumed=resumed,
     )
     if not finished:
         model.learn(
@@ -334,6 +335,29 @@ def _train_behaviour(
     return model, callback.checkpoints
 
 
+@dataclass
+class _ResumedRun:
+    """What a run resumed exactly owes at the start of ``learn``: its gradient steps and its action noise."""
+
+    pending_gradient_steps: int
+    action_noise: ActionNoise | None
+
+
+def _overshoot(env_id: str, sac_kwargs: dict[str, Any]) -> int:
+    """Steps SAC may take past its budget: it finishes its last rollout, so the replay buffer must hold them too."""
+    train_freq = sac_kwargs.get("train_freq", 1)
+    frequency, unit = (train_freq, "step") if isinstance(train_freq, int) else tuple(train_freq)
+    if unit == "step":
+        return int(frequency) - 1
+    max_steps = gym.spec(env_id).max_episode_steps
+    if max_steps is None:
+        raise ValueError(
+            f"train_freq={train_freq!r} counts episodes, but {env_id} has no time limit to bound them; count steps"
+            " (an int) instead"
+        )
+    return int(frequency) * int(max_steps)
+
+
 def _resume_sac(
     path: Path,
     buffer_path: Path,
@@ -342,17 +366,17 @@ def _resume_sac(
     seed: int,
     done: int,
     buffer_size: int,
-    warn_if_inexact: bool = True,
-) -> tuple[SAC, int]:
+    training_goes_on: bool = True,
+) -> tuple[SAC, _ResumedRun | None]:
     """
     Load the SAC checkpoint at ``path`` with the replay buffer of step ``done``, grown to ``buffer_size`` rows (a
     larger budget than the interrupted run's).
 
-    With the checkpoint's training state at ``state_path``, the interrupted episode is rebuilt and the generators
-    restored, so that the run goes on as the uninterrupted one; otherwise (or if the env does not replay exactly) the
-    episode the interruption cut is marked truncated, the env restarts, and a warning says so.
+    If training goes on: with the checkpoint's training state at ``state_path``, the interrupted episode is rebuilt
+    and the generators restored, so that the run goes on as the uninterrupted one; otherwise (or if the env does not
+    replay exactly) the episode the interruption cut is marked truncated, the env restarts, and a warning says so.
 
-    :return: the model and the gradient steps it owes before its next rollout
+    :return: the model and, when resumed exactly, what it owes at the start of ``learn``
     """
     # force_reset=False keeps the zip's last observation, which the rebuilt episode must reach
     model = SAC.load(path, env=_make_training_env(env_id), device="cpu", force_reset=False, buffer_size=buffer_size)
@@ -373,19 +397,24 @@ def _resume_sac(
             grown[:held] = array[:held]
             setattr(buffer, name, grown)
         buffer.buffer_size, buffer.pos, buffer.full = buffer_size, held, False
-    if state_path is not None:
+    if not training_goes_on:
+        return model, None
+    why_not: str | None
+    if state_path is None:
+        why_not = "the checkpoint has no training state (made by an earlier version)"
+    elif not state_path.exists():
+        why_not = f"its training state {state_path} is missing"
+    else:
         state = load_from_pkl(state_path)
+        action_noise = copy.deepcopy(model.action_noise)
         why_not = restore_training_state(model, state, done)
         if why_not is None:
-            return model, int(state["pending_gradient_steps"])
-    else:
-        why_not = "the checkpoint has no training state (made by an earlier version)"
-    if warn_if_inexact:
-        warnings.warn(
-            f"The SAC run resumes from step {done} but not exactly as the uninterrupted run would have: {why_not}. The"
-            " cut episode is stored as a time-limit truncation and the env restarts.",
-            stacklevel=3,
-        )
+            return model, _ResumedRun(int(state["pending_gradient_steps"]), action_noise)
+    warnings.warn(
+        f"The SAC run resumes from step {done} but not exactly as the uninterrupted run would have: {why_not}. The"
+        " env restarts, and an episode the interruption cut is stored as a time-limit truncation.",
+        stacklevel=4,
+    )
     last = (held - 1) % buffer.buffer_size
     if not buffer.dones[last, 0]:
         # The env restarts here: the interrupted episode ends as a time-limit cut (bootstrapped, not a termination).
@@ -393,7 +422,7 @@ def _resume_sac(
         buffer.timeouts[last, 0] = 1.0
     model._last_obs = None  # type: ignore[assignment]  # learn() then resets the fresh env
     model.set_random_seed(seed + done)
-    return model, 0
+    return model, None
 
 
 def d4rl_recipe(
@@ -442,8 +471,9 @@ def d4rl_recipe(
     The run is resumable: every checkpoint saves the SAC model, its replay buffer, its random generators and how to
     rebuild the env's current episode, and ``save_dir/training.json``, atomically. A rerun with the same settings and
     ``save_dir`` goes on from the last checkpoint exactly as the uninterrupted run would have (for a deterministic
-    simulator such as MuJoCo); where the episode cannot be rebuilt, a warning says so and the cut episode is stored as
-    a time-limit truncation.
+    simulator such as MuJoCo, on the same torch build and thread count); where the episode cannot be rebuilt, a
+    warning says so and the cut episode is stored as a time-limit truncation. A larger ``train_steps`` goes on from
+    the last checkpoint too (a learning-rate schedule then stretches to the new budget).
 
     :param env_id: Gymnasium env id with Box observation and action spaces
     :param prefix: namespace of the datasets, e.g. ``local/hopper``
