@@ -106,9 +106,9 @@ class MoDAP(OfflineAlgorithm):
     :param actor_average_tau: Polyak weight of each gradient step's actor in an averaged actor that ``predict`` acts
         with: an exponential moving average of the actor's weights over about ``1 / actor_average_tau`` updates (as
         Diffusion-QL evaluates its EMA actor), the plain mean of the actors so far during the first ``1 /
-        actor_average_tau`` (so no pull towards the initial weights). The rollouts, the losses and
-        ``OfflineEvalCallback``'s diagnostics use the trained actor, so training is unchanged; 0 (default) acts with
-        the trained actor. Needs a policy with ``set_actor_average`` (``MlpGruPolicy``)
+        actor_average_tau`` (so no pull towards the initial weights). The rollouts and the losses use the trained
+        actor, so training is unchanged (``OfflineEvalCallback`` measures the averaged one, as ``predict`` acts with
+        it); 0 (default) acts with the trained actor. Needs a policy with ``set_actor_average`` (``MlpGruPolicy``)
     :param uncertainty_penalty: MAPLE/MOPO reward penalty coefficient (0 for MoDAP, 0.25 for MAPLE's D4RL default)
     :param uncertainty_normalization: ``"data"`` divides the penalty's uncertainty by its mean over the dataset's
         transitions, measured at each rollout (Neubay's normalisation): ``uncertainty_penalty`` is then the reward
