@@ -57,6 +57,8 @@ cpu = dict(n_models=5, n_init_models=7, rollout_length=5, rollout_horizon=50, ro
 import inspect
 if "actor_bc_coef" in inspect.signature(MoDAP).parameters:  # the paper's update in every version: no BC term
     cpu["actor_bc_coef"] = 0.0
+if "actor_average_tau" in inspect.signature(MoDAP).parameters:  # nor an averaged actor
+    cpu["actor_average_tau"] = 0.0
 out = {}
 for method, regularizer, penalty in (("maple", None, 0.25), ("mi", "mi", 0.0)):
     model = MoDAP("MlpGruPolicy", "Hopper-v5", dataset=dataset, diversity_regularizer=regularizer,

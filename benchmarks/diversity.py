@@ -194,6 +194,7 @@ def main() -> None:
         # the policy of the recorded tables (MoDAP's defaults before 0.2.0): the regulariser's effect, not the setting's
         real_ratio=args.real_ratio,
         actor_bc_coef=args.actor_bc_coef,
+        actor_average_tau=0.0,
     )
     ensemble_path = Path(args.ensemble) if args.ensemble else RESULTS / f"diversity_{tag}_ensemble.pt"
     if args.ensemble and not ensemble_path.exists():

@@ -38,7 +38,7 @@ RESULTS_DIR = Path(__file__).resolve().parent / "results"
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 # both with the policy of the recorded tables (MoDAP's defaults before 0.2.0: real_ratio 0.05, no actor BC term)
-PAPER_POLICY = dict(real_ratio=0.05, actor_bc_coef=0.0)
+PAPER_POLICY = dict(real_ratio=0.05, actor_bc_coef=0.0, actor_average_tau=0.0)
 SETTINGS = {
     "synthetic": dict(
         n_models=3, n_init_models=4, rollout_length=5, rollout_batch_size=500, rollout_freq=100, batch_size=64,

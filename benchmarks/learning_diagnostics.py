@@ -343,6 +343,7 @@ def make_model(args: argparse.Namespace, env: gym.Env, **overrides: Any) -> MoDA
         rollout_freq=args.rollout_freq,
         real_ratio=args.real_ratio,
         actor_bc_coef=args.actor_bc_coef,
+        actor_average_tau=0.0,  # the recorded diagnostics act with the trained actor
         batch_size=args.batch_size,
         diversity_regularizer=None if args.regularizer == "none" else args.regularizer,
         uncertainty_penalty=args.uncertainty_penalty,

@@ -63,6 +63,7 @@ def main() -> None:
         rollout_freq=args.rollout_freq,
         real_ratio=0.05,
         actor_bc_coef=0.0,
+        actor_average_tau=0.0,
         diversity_coef=args.diversity_coef,
         diversity_batch_size=args.diversity_batch_size,
         model_update_steps=args.model_update_steps,

@@ -15,7 +15,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_modap import MoDAP
 
-SETTINGS = {"defaults": {}, "paper": dict(actor_bc_coef=0.0, real_ratio=0.05)}
+SETTINGS = {"defaults": {}, "paper": dict(actor_bc_coef=0.0, actor_average_tau=0.0, real_ratio=0.05)}
 
 
 def main() -> None:

@@ -38,7 +38,8 @@ from sb3_modap import MoDAP
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 CPU_SIZES = dict(
     n_models=5, n_init_models=7, rollout_length=5, rollout_horizon=50, rollout_batch_size=1000, rollout_freq=1000,
-    real_ratio=0.05, actor_bc_coef=0.0, batch_size=128, diversity_batch_size=256, model_update_steps=20,
+    real_ratio=0.05, actor_bc_coef=0.0, actor_average_tau=0.0, batch_size=128, diversity_batch_size=256,
+    model_update_steps=20,
     policy_kwargs=dict(net_arch=[128, 128], gru_hidden_size=64),
     dynamics_kwargs=dict(net_arch=[200, 200, 200, 200], max_epochs=1),
 )  # fmt: skip

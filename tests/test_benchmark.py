@@ -132,8 +132,9 @@ def test_resume_from_checkpoint(dataset, tmp_path, monkeypatch):
 def test_off_grid_last_evaluation(dataset, tmp_path):
     # a run that does not end on the evaluation grid is evaluated at its last step, in the result and in SB3's npz
     jobs, ensembles = build_suite(
-        [dataset.spec.dataset_id], ["none"], [0], str(tmp_path), protocol="tiny", steps=30, eval_freq=25, eval_episodes=1
-    )
+        [dataset.spec.dataset_id], ["none"], [0], str(tmp_path), protocol="tiny", steps=30, eval_freq=25,
+        eval_episodes=1, params={"actor_average_tau": 0.0},
+    )  # fmt: skip
     [result] = run_suite(jobs, ensembles, use_ray=False, log=lambda line: None)
     assert result["status"] == "done", result.get("traceback")
     assert [point["step"] for point in result["curve"]] == [0, 25, 30]
@@ -244,21 +245,25 @@ def test_build_suite_grid_and_ensembles(tmp_path):
     plain = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path))[0][0].job_id
     neutral, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), params={"actor_average_tau": 0.0})
     averaged, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), params={"actor_average_tau": 0.001})
-    assert neutral[0].job_id == plain != averaged[0].job_id and "actor_average_tau" not in resolved_settings({})
+    assert neutral[0].job_id == plain != averaged[0].job_id
+    assert "actor_average_tau" not in resolved_settings({"actor_average_tau": 0.0})
 
 
 def test_protocols_keep_the_papers_algorithm_whatever_the_defaults(tmp_path):
     """MoDAP's defaults are the setting measured on D4RL-quality data; the paper and cpu presets write the paper's
-    algorithm out (no actor BC term, real ratio 0.05), so that a change of default moves no preset."""
+    algorithm out (no actor BC term, the trained actor acting, real ratio 0.05), so that a change of default moves no
+    preset, nor the names of its jobs."""
     defaults = inspect.signature(MoDAP).parameters
-    assert (defaults["actor_bc_coef"].default, defaults["real_ratio"].default) == (0.4, 0.5)
+    measured = {"actor_bc_coef": 1.0, "actor_average_tau": 0.001, "real_ratio": 0.5}
+    assert {name: defaults[name].default for name in measured} == measured
+    papers = {"actor_bc_coef": 0.0, "actor_average_tau": 0.0, "real_ratio": 0.05}
     for protocol in ("paper", "cpu"):
         (job,), _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), protocol=protocol)
-        assert (job.kwargs["actor_bc_coef"], job.kwargs["real_ratio"]) == (0.0, 0.05), protocol
-    (job,), _ = build_suite(
-        ["a/b/c-v0"], ["mi"], [0], str(tmp_path), protocol="cpu", params={"actor_bc_coef": 0.4, "real_ratio": 0.5}
-    )
-    assert (job.kwargs["actor_bc_coef"], job.kwargs["real_ratio"]) == (0.4, 0.5)
+        assert {name: job.kwargs[name] for name in papers} == papers, protocol
+        # the averaged actor's neutral value leaves it out of the name, as before it existed
+        assert "actor_average_tau" not in resolved_settings(job.kwargs)
+    (job,), _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), protocol="cpu", params=measured)
+    assert {name: job.kwargs[name] for name in measured} == measured
 
 
 def test_job_names_follow_what_a_regularizer_name_means(tmp_path, monkeypatch):

@@ -84,7 +84,7 @@ def test_offline_eval_measures_the_acting_actor(dataset):
         return callback
 
     averaged = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, actor_average_tau=0.5, **settings).learn(20)
-    trained_only = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **settings).learn(20)
+    trained_only = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, actor_average_tau=0.0, **settings).learn(20)
     acting = evaluate(averaged).evaluate()
     with averaged.policy.trained_actor_acting():
         trained = evaluate(averaged).evaluate()

@@ -203,11 +203,12 @@ def test_configs(name):
     assert configs[ENV_ID]["dataset"] == EMBEDDED_DATASETS[ENV_ID]
     n_models, n_init_models = (5, 7) if name == "modap.yml" else (10, 15)
     # D4RL entries: the setting measured on D4RL-quality data; low data: the paper's NeoRL algorithm
-    real_ratio, actor_bc_coef = (0.5, 0.4) if name == "modap.yml" else (0.05, 0.0)
+    real_ratio, actor_bc_coef, actor_average_tau = (0.5, 1.0, 0.001) if name == "modap.yml" else (0.05, 0.0, 0.0)
     for env_id in ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"):
         config = configs[env_id]
         assert (config["n_models"], config["n_init_models"]) == (n_models, n_init_models)
         assert (config["rollout_length"], config["real_ratio"], config["actor_bc_coef"]) == (5, real_ratio, actor_bc_coef)
+        assert config["actor_average_tau"] == actor_average_tau
         # the paper's model steps per iteration, whether as 50,000 x 5 or as longer rollouts cut into 5-step segments
         horizon = config.get("rollout_horizon") or config["rollout_length"]
         assert config["rollout_batch_size"] * horizon == 250_000 and horizon % config["rollout_length"] == 0

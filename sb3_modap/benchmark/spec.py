@@ -14,11 +14,11 @@ from typing import Any
 
 # Constructor settings of each protocol, on top of MoDAP's defaults; with the gradient steps and evaluation grid.
 # "paper": the paper's D4RL settings, written out so that a change of MoDAP's defaults does not move the preset (the
-# paper has no actor BC term and a real ratio of 0.05), for GPUs. "cpu": the same algorithm at reduced sizes for 2 CPU
-# cores, with the long rollouts of the learning diagnostics (1,000 starts x 50 steps cut into 5-step segments: the
-# model steps of 10,000 x 5) that made Hopper learn (benchmarks/results/learning/). The setting measured to learn on
-# D4RL-quality data is MoDAP's default: -params actor_bc_coef:0.4 real_ratio:0.5.
-# "tiny": seconds per job, to check a set-up end to end. The regulariser's own settings
+# paper has no actor BC term, no averaged actor and a real ratio of 0.05), for GPUs. "cpu": the same algorithm at
+# reduced sizes for 2 CPU cores, with the long rollouts of the learning diagnostics (1,000 starts x 50 steps cut into
+# 5-step segments: the model steps of 10,000 x 5) that made Hopper learn (benchmarks/results/learning/). The setting
+# measured to learn on D4RL-quality data is MoDAP's default: -params actor_bc_coef:1.0 actor_average_tau:0.001
+# real_ratio:0.5. "tiny": seconds per job, to check a set-up end to end. The regulariser's own settings
 # (diversity_coef, ...) stay MoDAP's defaults in all three.
 PROTOCOLS: dict[str, dict[str, Any]] = {
     "paper": dict(
@@ -27,7 +27,8 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
         eval_episodes=10,
         kwargs=dict(
             n_models=5, n_init_models=7, rollout_length=5, rollout_batch_size=50_000, rollout_freq=1000,
-            real_ratio=0.05, actor_bc_coef=0.0, batch_size=256, learning_rate=3e-4, diversity_batch_size=1000,
+            real_ratio=0.05, actor_bc_coef=0.0, actor_average_tau=0.0, batch_size=256, learning_rate=3e-4,
+            diversity_batch_size=1000,
             model_update_steps=50, policy_kwargs=dict(net_arch=[256, 256], gru_hidden_size=128),
             dynamics_kwargs=dict(net_arch=[200, 200, 200, 200]),
         ),
@@ -38,7 +39,8 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
         eval_episodes=5,
         kwargs=dict(
             n_models=5, n_init_models=7, rollout_length=5, rollout_horizon=50, rollout_batch_size=1000,
-            rollout_freq=1000, real_ratio=0.05, actor_bc_coef=0.0, batch_size=128, diversity_batch_size=256,
+            rollout_freq=1000, real_ratio=0.05, actor_bc_coef=0.0, actor_average_tau=0.0, batch_size=128,
+            diversity_batch_size=256,
             model_update_steps=20,
             policy_kwargs=dict(net_arch=[128, 128], gru_hidden_size=64),
             dynamics_kwargs=dict(net_arch=[200, 200, 200, 200], max_epochs=15),

@@ -96,8 +96,8 @@ class MoDAP(OfflineAlgorithm):
     :param actor_bc_coef: weight of a behaviour-cloning term in the actor's loss (TD3+BC's, in SAC form): the mean
         squared distance of the actor's mean action to the data's action (squashed units) on the minibatch's real
         segments, times the minibatch's mean ``|Q|`` (so that the weight does not depend on the reward scale);
-        ``1 / alpha`` is TD3+BC's ``alpha`` (the default, 0.4, for its 2.5: the setting measured on D4RL-quality
-        data); 0 for none (the paper's MoDAP)
+        ``1 / alpha`` is TD3+BC's ``alpha`` (the default, 1.0, for its alpha of 1: with ``actor_average_tau=0.001``,
+        the setting measured on D4RL-quality data); 0 for none (the paper's MoDAP)
     :param bc_warmup_steps: gradient steps of a behaviour-cloning warm start (CQL's policy warm-up): their
         minibatches are all real segments and the actor maximises the likelihood of the data's actions (with SAC's
         entropy term), while the critics and the entropy coefficient train as usual; logged as
@@ -108,7 +108,8 @@ class MoDAP(OfflineAlgorithm):
         Diffusion-QL evaluates its EMA actor), the plain mean of the actors so far during the first ``1 /
         actor_average_tau`` (so no pull towards the initial weights). The rollouts and the losses use the trained
         actor, so training is unchanged (``OfflineEvalCallback`` measures the averaged one, as ``predict`` acts with
-        it); 0 (default) acts with the trained actor. Needs a policy with ``set_actor_average`` (``MlpGruPolicy``)
+        it); default 0.001 (the measured setting, with ``actor_bc_coef=1.0``); 0 acts with the trained actor (the
+        paper's MoDAP). Needs a policy with ``set_actor_average`` (``MlpGruPolicy``)
     :param uncertainty_penalty: MAPLE/MOPO reward penalty coefficient (0 for MoDAP, 0.25 for MAPLE's D4RL default)
     :param uncertainty_normalization: ``"data"`` divides the penalty's uncertainty by its mean over the dataset's
         transitions, measured at each rollout (Neubay's normalisation): ``uncertainty_penalty`` is then the reward
@@ -194,9 +195,9 @@ class MoDAP(OfflineAlgorithm):
         diversity_starts: str = "data",
         model_update_steps: int = 50,
         dynamics_batch_size: int = 256,
-        actor_bc_coef: float = 0.4,
+        actor_bc_coef: float = 1.0,
         bc_warmup_steps: int = 0,
-        actor_average_tau: float = 0.0,
+        actor_average_tau: float = 0.001,
         uncertainty_penalty: float = 0.0,
         uncertainty_normalization: str | None = None,
         rollout_uncertainty_quantile: float | None = None,
@@ -330,7 +331,7 @@ class MoDAP(OfflineAlgorithm):
             if tau > 0:
                 raise TypeError(
                     "actor_average_tau needs a policy with set_actor_average (MlpGruPolicy's), got "
-                    f"{type(self.policy).__name__}"
+                    f"{type(self.policy).__name__}: pass actor_average_tau=0 to act with the trained actor"
                 )
             return None
         set_average(tau > 0)

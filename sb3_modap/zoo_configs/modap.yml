@@ -4,7 +4,7 @@
 # `normalize` must stay False: the datasets hold raw observations.
 
 # The embedded default: a small dataset shipped with sb3-modap; small, fast settings (a few minutes on 2 CPU cores).
-# The paper's algorithm (real_ratio 0.05, no actor BC term): with the README quickstart's settings on this
+# The paper's algorithm (real_ratio 0.05, no actor BC term, the trained actor acting): with the README quickstart's settings on this
 # easy-to-model set it scores 86-91 normalised at 4k updates against 50-53 with MoDAP's defaults (data: 41.7;
 # docs/results.md).
 Pendulum-v1:
@@ -21,6 +21,7 @@ Pendulum-v1:
   rollout_freq: 250
   real_ratio: 0.05
   actor_bc_coef: 0.0
+  actor_average_tau: 0.0
   diversity_regularizer: mi
   diversity_coef: 1.5
   diversity_batch_size: 256
@@ -34,8 +35,9 @@ Pendulum-v1:
 
 # D4RL-style Minari datasets: the paper's sizes (5 of 7 models, k = 5, 256x256 policy, 4x200 models) with the setting
 # measured to learn on D4RL-quality data (docs/results.md): half of each minibatch real (real_ratio 0.5) and the
-# actor's behaviour-cloning term (actor_bc_coef 0.4, TD3+BC's alpha 2.5). The paper's own algorithm:
-#   -params real_ratio:0.05 actor_bc_coef:0.0
+# actor's behaviour-cloning term (actor_bc_coef 1.0, TD3+BC's alpha 1), acting with the actor's weights averaged
+# over about 1,000 updates (actor_average_tau 0.001). The paper's own algorithm:
+#   -params real_ratio:0.05 actor_bc_coef:0.0 actor_average_tau:0.0
 # The entries of the other Gymnasium MuJoCo envs with a Minari mujoco/<env>/medium-v0 dataset reuse HalfCheetah's
 # (<<: *d4rl) and change the dataset; the paper has no results on those envs, so their settings are a starting point.
 # Hopper rolls each start out 50 steps, cut into k = 5 segments (the same model steps: 5,000 x 50 = 50,000 x 5): with
@@ -56,7 +58,8 @@ Hopper-v5:
   rollout_batch_size: 5000
   rollout_freq: 1000
   real_ratio: 0.5
-  actor_bc_coef: 0.4
+  actor_bc_coef: 1.0
+  actor_average_tau: 0.001
   diversity_regularizer: mi
   diversity_coef: 1.5
   model_update_steps: 50
@@ -82,7 +85,8 @@ HalfCheetah-v5: &d4rl
   rollout_batch_size: 50000
   rollout_freq: 1000
   real_ratio: 0.5
-  actor_bc_coef: 0.4
+  actor_bc_coef: 1.0
+  actor_average_tau: 0.001
   diversity_regularizer: mi
   diversity_coef: 1.5
   model_update_steps: 50
@@ -108,7 +112,8 @@ Walker2d-v5:
   rollout_batch_size: 50000
   rollout_freq: 1000
   real_ratio: 0.5
-  actor_bc_coef: 0.4
+  actor_bc_coef: 1.0
+  actor_average_tau: 0.001
   diversity_regularizer: mi
   diversity_coef: 1.5
   model_update_steps: 50

@@ -23,6 +23,7 @@ Pendulum-v1:
   rollout_freq: 250
   real_ratio: 0.05
   actor_bc_coef: 0.0
+  actor_average_tau: 0.0
   diversity_regularizer: mi
   diversity_coef: 1.5
   diversity_batch_size: 256
@@ -51,6 +52,7 @@ Hopper-v5:
   rollout_freq: 1000
   real_ratio: 0.05
   actor_bc_coef: 0.0
+  actor_average_tau: 0.0
   diversity_regularizer: mi
   diversity_coef: 1.5
   model_update_steps: 50
@@ -77,6 +79,7 @@ HalfCheetah-v5:
   rollout_freq: 1000
   real_ratio: 0.05
   actor_bc_coef: 0.0
+  actor_average_tau: 0.0
   diversity_regularizer: mi
   diversity_coef: 1.5
   model_update_steps: 50
@@ -103,6 +106,7 @@ Walker2d-v5:
   rollout_freq: 1000
   real_ratio: 0.05
   actor_bc_coef: 0.0
+  actor_average_tau: 0.0
   diversity_regularizer: mi
   diversity_coef: 1.5
   model_update_steps: 50
