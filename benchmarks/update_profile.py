@@ -8,7 +8,7 @@
 2. **Alternatives**, each beside what the update does now, at the update's shapes, timed in this run:
    - the twin critics as one batched network (weights ``[2, in, out]``, ``baddbmm``, as EDAC/REDQ run them) against
      two MLPs, forward and backward;
-   - Adam's fused step against its per-tensor loop (the default);
+   - Adam's fused step (the default) against its per-tensor loop;
    - ``torch.compile`` of the critic MLPs (``--compile``: its compilation takes about half a minute).
 
     python benchmarks/update_profile.py [--compile]
@@ -28,6 +28,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import minari
+import numpy as np
 import torch as th
 from throughput import matmul_flops, matmul_peak, per_call, synthetic_dataset
 from torch import nn
@@ -117,18 +118,19 @@ def main() -> None:
     dataset = minari.load_dataset(dataset_id) if dataset_id in minari.list_local_datasets() else synthetic_dataset(20, 500, 0)
     cpu = th.device("cpu")
     models = {}
-    for name, optimizer_kwargs in (("per-tensor Adam (default)", {}), ("fused Adam", {"fused": True})):
+    default, loop = "fused Adam (default)", "per-tensor Adam"
+    for name, optimizer_kwargs in ((default, {"fused": True}), (loop, {})):
         kwargs = {**CPU_SIZES, "policy_kwargs": {**CPU_SIZES["policy_kwargs"], "optimizer_kwargs": optimizer_kwargs}}
         model = MoDAP("MlpGruPolicy", "Hopper-v5", dataset=dataset, diversity_regularizer=None, seed=0, device="cpu", **kwargs)
         model.learn(1)
         model.train(10, 128)
         models[name] = model
     seconds: dict[str, list[float]] = {name: [] for name in models}
-    for _ in range(3):  # alternated, best of three
-        for name, model in models.items():
-            seconds[name].append(per_call(lambda m=model: m.train(1, 128), 50, cpu))
-    best = {name: min(values) for name, values in seconds.items()}
-    model = models["per-tensor Adam (default)"]
+    for index in range(6):  # ABBA rounds: a load that drifts weighs on both; the median of each
+        for name in list(models) if index % 2 == 0 else list(models)[::-1]:
+            seconds[name].append(per_call(lambda m=models[name]: m.train(1, 128), 50, cpu))
+    best = {name: float(np.median(values)) for name, values in seconds.items()}
+    model = models[default]
     flops = matmul_flops(lambda: model.train(1, 128), cpu)
     peak = matmul_peak(1, 768, 128, 128, cpu)
     shares = profile_update(model)
@@ -139,11 +141,11 @@ def main() -> None:
     lines = [
         f"One thread, load average {load[0]:.2f}; the `cpu` protocol's sizes (128x128, GRU 64, minibatch 128 x 5 steps).",
         "",
-        f"- Updates/s: {1 / best['per-tensor Adam (default)']:.1f} with Adam's per-tensor step (the default),"
-        f" {1 / best['fused Adam']:.1f} with its fused step ({best['per-tensor Adam (default)'] / best['fused Adam']:.2f}x).",
+        f"- Updates/s: {1 / best[default]:.1f} with Adam's fused step (the default), {1 / best[loop]:.1f} with its"
+        f" per-tensor loop (fused: {best[loop] / best[default]:.2f}x).",
         f"- Matrix-product FLOPs per update: {flops / 1e9:.3f} G; same-run peak (768x128 @ 128x128): {peak / 1e9:.1f}"
-        f" GFLOP/s; achieved {flops / best['per-tensor Adam (default)'] / 1e9:.1f} GFLOP/s,"
-        f" **{flops / best['per-tensor Adam (default)'] / peak:.0%} of the peak**.",
+        f" GFLOP/s; achieved {flops / best[default] / 1e9:.1f} GFLOP/s, **{flops / best[default] / peak:.0%} of the"
+        " peak**.",
         f"- The matrix products alone, at the update's own shapes, run at {matmul_rate / 1e9:.1f} GFLOP/s,"
         f" **{matmul_rate / peak:.0%} of the peak**: the most any removal of the other ops could reach.",
         "",

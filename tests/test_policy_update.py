@@ -1,7 +1,9 @@
 """The SAC update's implementation choices keep its numbers, and zips saved by earlier versions act as they did."""
 
 import io
+import zipfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -46,25 +48,68 @@ def test_saved_zip_keeps_its_algorithm_for_settings_added_later(version, tmp_pat
     assert MoDAP.load(tmp_path / "resaved.zip", device="cpu").fidelity_coef == 1.0
 
 
-def _trained(optimizer_kwargs: dict, learning_rate: float = 3e-4) -> MoDAP:
+@pytest.mark.parametrize("version", ["0.1.0", "0.2.0"])
+def test_saved_zip_trains_on_with_its_adam_state_under_the_fused_step(version):
+    """Zips saved with Adam's per-tensor loop load into today's default fused step with their moments and step counts,
+    and take a step from them."""
+    path = DATA / f"modap-{version}-pendulum.zip"
+    model = MoDAP.load(path, device="cpu")
+    for name in ("actor", "critic"):
+        optimizer = getattr(model, name).optimizer
+        assert optimizer.defaults["fused"]
+        with zipfile.ZipFile(path) as archive:
+            saved = th.load(io.BytesIO(archive.read(f"{name}.optimizer.pth")), weights_only=False)["state"]
+        loaded = optimizer.state_dict()["state"]
+        assert saved.keys() == loaded.keys() and len(saved) > 0
+        for key, state in saved.items():
+            for field in ("step", "exp_avg", "exp_avg_sq"):
+                th.testing.assert_close(loaded[key][field], state[field], rtol=0, atol=0)
+        params = [p for group in optimizer.param_groups for p in group["params"]]
+        before = [p.detach().clone() for p in params]
+        for param in params:
+            param.grad = th.ones_like(param)
+        optimizer.step()
+        assert all(not th.equal(a, b) for a, b in zip(before, params, strict=True))
+        stepped = optimizer.state_dict()["state"]
+        assert all(stepped[key]["step"].item() == state["step"].item() + 1 for key, state in saved.items())
+
+
+def _trained(optimizer_kwargs: dict | None, learning_rate: float = 3e-4, **kwargs: Any) -> MoDAP:
     model = MoDAP(
         "MlpGruPolicy", "Pendulum-v1", seed=3, device="cpu", diversity_regularizer=None, learning_rate=learning_rate, **TINY,
-        policy_kwargs=dict(net_arch=[16], gru_hidden_size=8, optimizer_kwargs=optimizer_kwargs),
+        policy_kwargs=dict(net_arch=[16], gru_hidden_size=8, optimizer_kwargs=optimizer_kwargs), **kwargs,
     )  # fmt: skip
     model.learn(40)
     return model
 
 
 def test_fused_adam_update_matches_the_per_tensor_one():
-    """Adam's fused step (``optimizer_kwargs=dict(fused=True)``) trains the same networks as the per-tensor loop (the
-    default), within float tolerance."""
-    fused, loop = _trained(dict(fused=True)), _trained({})
-    assert fused.actor.optimizer.defaults["fused"] and not loop.actor.optimizer.defaults.get("fused")
+    """Adam's fused step (the default) trains the same networks as its per-tensor loop (``optimizer_kwargs={}``),
+    within float tolerance."""
+    fused, loop = _trained(None), _trained({})
+    assert fused.actor.optimizer.defaults["fused"] and fused.critic.optimizer.defaults["fused"]
+    assert not loop.actor.optimizer.defaults.get("fused") and not loop.critic.optimizer.defaults.get("fused")
     for a, b in zip(fused.policy.parameters(), loop.policy.parameters(), strict=True):
         th.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     # and the comparison can fail: training moved the networks
     untrained = _trained(dict(fused=True), learning_rate=0.0)
     assert any(not th.equal(a, b) for a, b in zip(fused.policy.parameters(), untrained.policy.parameters()))
+
+
+def test_compiled_update_trains_the_networks_of_the_eager_one(tmp_path):
+    """``compile_update`` runs the update's graphs through ``torch.compile`` and trains the same networks as the eager
+    update, the BC warm start and the BC term included, within float tolerance; the compiled graphs are not saved, and
+    a loaded zip compiles again. (``aot_eager``: dynamo's graphs and autograd's compiled backward without inductor's
+    code generation, which takes a minute at these sizes on a cold cache; ``benchmarks/compile_probe.py`` runs it.)"""
+    options = dict(backend="aot_eager")
+    settings = dict(bc_warmup_steps=10, actor_bc_coef=1.0)
+    compiled, eager = _trained({}, compile_update=options, **settings), _trained({}, **settings)
+    assert compiled._compiled_update_graphs is not None and eager._compiled_update_graphs is None
+    for a, b in zip(compiled.policy.parameters(), eager.policy.parameters(), strict=True):
+        th.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    compiled.save(tmp_path / "compiled.zip")
+    loaded = MoDAP.load(tmp_path / "compiled.zip", device="cpu")
+    assert loaded.compile_update == options and loaded._compiled_update_graphs is None
 
 
 def test_critic_and_encoder_shortcuts_equal_the_sb3_modules():

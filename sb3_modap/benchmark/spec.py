@@ -104,7 +104,7 @@ def constructor_arguments() -> list[str]:
 
 # MoDAP settings added after the job names digested the defaults, whose default leaves a run as it was: named only
 # when set, so that a suite's jobs keep their names (and resume) across the upgrade
-_NAMED_ONLY_WHEN_SET = {"actor_average_tau": 0.0}
+_NAMED_ONLY_WHEN_SET = {"actor_average_tau": 0.0, "compile_update": False}
 
 
 def resolved_settings(kwargs: dict[str, Any]) -> dict[str, Any]:

@@ -142,6 +142,10 @@ class MoDAP(OfflineAlgorithm):
         (:func:`~sb3_modap.common.rollout.model_rollout` with the settings above). A stand-in (the true simulator, for a
         diagnostic) changes nothing else of the training; the rollout settings (``rollout_horizon``, the penalty, its
         normalisation and the cut-off) are then the source's to apply. Not saved: pass it to ``load`` again
+    :param compile_update: run the SAC update's three graphs (actor pass, critic loss, actor loss) through
+        ``torch.compile`` (``True``; or a dict of its keyword arguments, ``dict(mode="reduce-overhead")`` say): the
+        first updates compile them (tens of seconds, and on the CPU a C++ compiler), the losses stay the same within
+        float tolerance (``docs/results.md``: 1.11x the update rate on one CPU thread at the ``cpu`` protocol's sizes)
     :param _init_setup_model: whether to build the networks at creation
     """
 
@@ -213,6 +217,7 @@ class MoDAP(OfflineAlgorithm):
         device: th.device | str = "auto",
         diversity_probe: bool = True,
         rollout_source: RolloutSource | None = None,
+        compile_update: bool | dict[str, Any] = False,
         _init_setup_model: bool = True,
     ):
         # the arguments with a range or a set of values, checked (args); the others are used as given
@@ -263,6 +268,8 @@ class MoDAP(OfflineAlgorithm):
         self.termination_fn = termination_fn
         self.diversity_probe = bool(diversity_probe)
         self.rollout_source = rollout_source
+        self.compile_update = compile_update if isinstance(compile_update, dict) else bool(compile_update)
+        self._compiled_update_graphs: tuple[Any, Any, Any] | None = None
         self._pretrained_dynamics = DynamicsEnsemble.load(dynamics, device="cpu") if isinstance(dynamics, str) else dynamics
         # the last model update's statistics (also logged under dynamics/)
         self.dynamics_stats: dict[str, float] = {}
@@ -403,58 +410,32 @@ class MoDAP(OfflineAlgorithm):
         q_high = self.dynamics.reward_high.clamp(min=0.0) / (1.0 - self.gamma)
         names = ("actor_loss", "critic_loss", "ent_coef", "ent_coef_loss", "actor_bc_loss", "bc_warmup_nll")
         stats: dict[str, list[th.Tensor]] = {name: [] for name in names}
-        actor_bc_coef = self.actor_bc_coef
         actor_average = self._sync_actor_average()
+        actor_pass, critic_loss_of, actor_loss_of = self._update_graphs()
         for _ in range(gradient_steps):
             n_real = self._n_real(batch_size)
             batch = self._sample_batch(batch_size)
-            # GRU inputs at each step: [s_t, a_{t-1}], t = 0..k
-            previous = th.cat([batch.previous_actions.unsqueeze(1), batch.actions], dim=1)
-            gru_inputs = self.actor.encoder.inputs(batch.observations, previous)  # the three encoders read one history
-            actor_latent = self.actor.encoder.unroll(gru_inputs, batch.actor_hidden)  # (B, k + 1, H)
-            critic_latent = self.critic.encoder.unroll(gru_inputs, batch.critic_hidden)
-            obs, next_obs, mask = batch.observations[:, :-1], batch.observations[:, 1:], batch.masks
-
-            # one actor pass over s_0 .. s_k: the first k for the losses, the last k (detached) for the targets
-            all_actions, all_log_prob = self.actor.action_log_prob(batch.observations, actor_latent)  # (B, k + 1, A)
-            actions_pi, log_prob = all_actions[:, :-1], all_log_prob[:, :-1]
+            gru_inputs, actor_latent, all_actions, all_log_prob = actor_pass(batch)
+            log_prob = all_log_prob[:, :-1]
             ent_coef, ent_coef_loss = entropy_coefficient_step(
-                self.log_ent_coef, self.ent_coef_optimizer, self.ent_coef_tensor, log_prob, float(self.target_entropy), mask
+                self.log_ent_coef, self.ent_coef_optimizer, self.ent_coef_tensor, log_prob, float(self.target_entropy),
+                batch.masks,
+            )  # fmt: skip
+            critic_loss, critic_latent = critic_loss_of(
+                batch, gru_inputs, all_actions[:, 1:].detach(), all_log_prob[:, 1:].detach(), ent_coef, q_low, q_high
             )
-
-            with th.no_grad():
-                next_actions, next_log_prob = all_actions[:, 1:].detach(), all_log_prob[:, 1:].detach()
-                target_latent = self.critic_target.encoder.unroll(gru_inputs, batch.critic_hidden)[:, 1:]
-                next_q = self.critic_target(next_obs, target_latent, next_actions).min(dim=0).values
-                next_q = next_q - ent_coef * next_log_prob
-                target_q = batch.rewards + (1.0 - batch.terminations) * self.gamma * next_q
-                target_q = target_q.clamp(min=q_low).clamp(max=q_high)
-
-            current_q = self.critic(obs, critic_latent[:, :-1], batch.actions)  # (n_critics, B, k)
-            critic_loss = 0.5 * sum(masked_mean((q - target_q) ** 2, mask) for q in current_q)
-            assert isinstance(critic_loss, th.Tensor)
             self.critic.optimizer.zero_grad()
             critic_loss.backward()
             self.critic.optimizer.step()
 
             warming_up = self._n_updates < self.bc_warmup_steps
-            if warming_up:
-                # the warm start: every segment is real, the actor imitates the data's actions
-                data_log_prob = self.actor.log_likelihood(obs, actor_latent[:, :-1], batch.actions)
-                actor_loss = masked_mean(ent_coef * log_prob - data_log_prob, mask)
-                stats["bc_warmup_nll"].append(-masked_mean(data_log_prob, mask).detach())
-            else:
-                q_pi = self.critic(obs, critic_latent[:, :-1].detach(), actions_pi).min(dim=0).values
-                actor_loss = masked_mean(ent_coef * log_prob - q_pi, mask)
-            if actor_bc_coef > 0 and n_real > 0 and not warming_up:
-                # TD3+BC in SAC form, on the real segments: the mean action against the data's (both in [-1, 1])
-                real_obs, real_latent = obs[:n_real], actor_latent[:n_real, :-1]
-                real_mean = self.actor.act(
-                    real_obs.reshape(-1, real_obs.shape[-1]), real_latent.reshape(-1, real_latent.shape[-1]), True
-                ).reshape(batch.actions[:n_real].shape)
-                bc_loss = masked_mean((real_mean - batch.actions[:n_real]).square().mean(-1), mask[:n_real])
-                actor_loss = actor_loss + actor_bc_coef * masked_mean(q_pi.abs(), mask).detach() * bc_loss
-                stats["actor_bc_loss"].append(bc_loss.detach())
+            actor_loss, bc_loss, warmup_nll = actor_loss_of(
+                batch, actor_latent, critic_latent, all_actions[:, :-1], log_prob, ent_coef, n_real, warming_up
+            )
+            if warmup_nll is not None:
+                stats["bc_warmup_nll"].append(warmup_nll)
+            if bc_loss is not None:
+                stats["actor_bc_loss"].append(bc_loss)
             self.actor.optimizer.zero_grad()
             # gradients of the actor's parameters only: the critics' weight gradients would be thrown away
             actor_params = [p for group in self.actor.optimizer.param_groups for p in group["params"]]
@@ -478,6 +459,82 @@ class MoDAP(OfflineAlgorithm):
         for name, values in stats.items():
             if values:
                 self.record_on_device(f"train/{name}", th.stack(values).mean())
+
+    def _update_graphs(self) -> tuple[Any, Any, Any]:
+        """The update's three graphs (:meth:`_actor_pass`, :meth:`_critic_loss`, :meth:`_actor_loss`), compiled once
+        with ``torch.compile`` when ``compile_update`` is set."""
+        graphs = (self._actor_pass, self._critic_loss, self._actor_loss)
+        if not self.compile_update:
+            return graphs
+        if self._compiled_update_graphs is None:
+            th._dynamo.config.allow_rnn = True  # trace the GRUs instead of breaking the graph at each
+            options = self.compile_update if isinstance(self.compile_update, dict) else {}
+            actor_pass, critic_loss, actor_loss = (th.compile(graph, **options) for graph in graphs)
+            self._compiled_update_graphs = (actor_pass, critic_loss, actor_loss)
+        return self._compiled_update_graphs
+
+    def _actor_pass(self, batch: SegmentSamples) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+        """The GRU inputs ``[s_t, a_{t-1}]`` (t = 0..k, read by all three encoders), the actor's latent states and one
+        actor pass over ``s_0 .. s_k``: the first k for the losses, the last k (detached) for the targets."""
+        previous = th.cat([batch.previous_actions.unsqueeze(1), batch.actions], dim=1)
+        gru_inputs = self.actor.encoder.inputs(batch.observations, previous)
+        actor_latent = self.actor.encoder.unroll(gru_inputs, batch.actor_hidden)  # (B, k + 1, H)
+        all_actions, all_log_prob = self.actor.action_log_prob(batch.observations, actor_latent)  # (B, k + 1, A)
+        return gru_inputs, actor_latent, all_actions, all_log_prob
+
+    def _critic_loss(
+        self,
+        batch: SegmentSamples,
+        gru_inputs: th.Tensor,
+        next_actions: th.Tensor,
+        next_log_prob: th.Tensor,
+        ent_coef: th.Tensor,
+        q_low: float | th.Tensor,
+        q_high: th.Tensor,
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """The critics' TD loss against the target critics, and the critics' latent states (detached, for the actor)."""
+        critic_latent = self.critic.encoder.unroll(gru_inputs, batch.critic_hidden)
+        with th.no_grad():
+            target_latent = self.critic_target.encoder.unroll(gru_inputs, batch.critic_hidden)[:, 1:]
+            next_q = self.critic_target(batch.observations[:, 1:], target_latent, next_actions).min(dim=0).values
+            next_q = next_q - ent_coef * next_log_prob
+            target_q = batch.rewards + (1.0 - batch.terminations) * self.gamma * next_q
+            target_q = target_q.clamp(min=q_low).clamp(max=q_high)
+        current_q = self.critic(batch.observations[:, :-1], critic_latent[:, :-1], batch.actions)  # (n_critics, B, k)
+        critic_loss = 0.5 * sum(masked_mean((q - target_q) ** 2, batch.masks) for q in current_q)
+        assert isinstance(critic_loss, th.Tensor)
+        return critic_loss, critic_latent.detach()
+
+    def _actor_loss(
+        self,
+        batch: SegmentSamples,
+        actor_latent: th.Tensor,
+        critic_latent: th.Tensor,
+        actions_pi: th.Tensor,
+        log_prob: th.Tensor,
+        ent_coef: th.Tensor,
+        n_real: int,
+        warming_up: bool,
+    ) -> tuple[th.Tensor, th.Tensor | None, th.Tensor | None]:
+        """The actor's loss (by the critics as just updated), its BC term and the warm start's NLL (``None`` when
+        not computed, both detached)."""
+        obs, mask = batch.observations[:, :-1], batch.masks
+        if warming_up:
+            # the warm start: every segment is real, the actor imitates the data's actions
+            data_log_prob = self.actor.log_likelihood(obs, actor_latent[:, :-1], batch.actions)
+            return masked_mean(ent_coef * log_prob - data_log_prob, mask), None, -masked_mean(data_log_prob, mask).detach()
+        q_pi = self.critic(obs, critic_latent[:, :-1], actions_pi).min(dim=0).values
+        actor_loss = masked_mean(ent_coef * log_prob - q_pi, mask)
+        if self.actor_bc_coef == 0 or n_real == 0:
+            return actor_loss, None, None
+        # TD3+BC in SAC form, on the real segments: the mean action against the data's (both in [-1, 1])
+        real_obs, real_latent = obs[:n_real], actor_latent[:n_real, :-1]
+        real_mean = self.actor.act(
+            real_obs.reshape(-1, real_obs.shape[-1]), real_latent.reshape(-1, real_latent.shape[-1]), True
+        ).reshape(batch.actions[:n_real].shape)
+        bc_loss = masked_mean((real_mean - batch.actions[:n_real]).square().mean(-1), mask[:n_real])
+        actor_loss = actor_loss + self.actor_bc_coef * masked_mean(q_pi.abs(), mask).detach() * bc_loss
+        return actor_loss, bc_loss.detach(), None
 
     def _generate_rollouts(self) -> None:
         """One iteration's rollouts from ``rollout_source`` (the elites by default) into the segment buffer."""
@@ -680,6 +737,7 @@ class MoDAP(OfflineAlgorithm):
             "_pretrained_dynamics",
             "_saved_hidden_encoders",
             "rollout_source",
+            "_compiled_update_graphs",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

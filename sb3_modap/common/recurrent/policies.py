@@ -159,7 +159,8 @@ class MlpGruPolicy(BasePolicy):
     :param clip_mean: clip the Gaussian mean of the actor (SB3 SAC's default)
     :param n_critics: number of critics
     :param optimizer_class: optimizer of the actor and the critics
-    :param optimizer_kwargs: its keyword arguments, except the learning rate
+    :param optimizer_kwargs: its keyword arguments, except the learning rate (``None``: ``{"fused": True}`` for Adam
+        and AdamW, their fused step; ``{}``: their per-tensor loop)
     :param keep_actor_average: keep ``actor_average``, an average of the actor's weights that :meth:`predict` acts
         with (the algorithm updates it, :meth:`set_actor_average`; rollouts and the losses use ``actor``)
     """
@@ -184,6 +185,10 @@ class MlpGruPolicy(BasePolicy):
         optimizer_kwargs: dict[str, Any] | None = None,
         keep_actor_average: bool = False,
     ):
+        if optimizer_kwargs is None and optimizer_class in (th.optim.Adam, th.optim.AdamW):
+            # Adam's fused step: 1.04-1.07x the update rate of its per-tensor loop at the `cpu` protocol's sizes
+            # (benchmarks/update_profile.py); optimizer_kwargs={} chooses the loop (zips keep what they were saved with)
+            optimizer_kwargs = {"fused": True}
         super().__init__(
             observation_space,
             action_space,
@@ -241,8 +246,6 @@ class MlpGruPolicy(BasePolicy):
         return RecurrentCritic(self._encoder(), critic).to(self.device)
 
     def _build(self, lr_schedule: Schedule) -> None:
-        # Adam's per-tensor step (torch's CPU default): its fused step measured slower on the CPU at the `cpu`
-        # protocol's sizes (benchmarks/update_profile.py); optimizer_kwargs=dict(fused=True) chooses it
         kwargs = self.optimizer_kwargs
         self.actor = self.make_actor()
         self.actor.optimizer = self.optimizer_class(self.actor.parameters(), lr=lr_schedule(1), **kwargs)  # type: ignore[call-arg]
