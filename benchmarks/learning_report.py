@@ -3,7 +3,8 @@
 Reads the job JSONs (``<results>/jobs/*.json`` of a suite folder, or a folder of copied job JSONs such as
 ``benchmarks/results/learning/d4rl-real-ratio/``) and writes a markdown report: per dataset, sweep point and method,
 the step at which each seed first reached the data's normalised return, whether its last 3 evaluations all stayed at
-80% of it or above, and their mean over the seeds; MoDAP against MAPLE-mode by that mean; each seed's curve every
+80% of it or above, and their mean over the seeds; MoDAP against MAPLE-mode by that mean; the evaluation episodes
+that fell below half the data's level once a seed had reached it; each seed's curve every
 ``--every`` steps. Only finished jobs count (a job still running toward a longer ``--steps`` is left out;
 ``--min-steps`` keeps the jobs trained at least that far, so that seeds of different lengths are not averaged)::
 
@@ -23,6 +24,7 @@ from collections import defaultdict
 from sb3_modap.benchmark.job import read_json
 from sb3_modap.benchmark.report import data_level_rows, data_level_table, dataset_scores, with_trained_actor_results
 from sb3_modap.benchmark.spec import method_label
+from sb3_modap.common.d4rl import reference_scores
 from sb3_modap.common.save_util import atomic_path
 
 
@@ -44,6 +46,38 @@ def load_results(folders: list[str], point: str | None, min_steps: int = 0) -> l
     return with_trained_actor_results(list(results.values()))
 
 
+def fall_table(results: list[dict], data_scores: dict[str, float]) -> list[str]:
+    """Per dataset and method: the evaluation episodes, from each seed's first evaluation at the data's level on, that
+    scored below half of it (normalised), out of all of them. A mean over 5 episodes hides whether a dip is one episode
+    that failed (a fall, a flip) or a policy that got worse everywhere."""
+    counts: dict[tuple[str, str], list[int]] = defaultdict(lambda: [0, 0])
+    for result in results:
+        level, reference = data_scores.get(result["dataset"]), reference_scores(result.get("env_id"))
+        if level is None or reference is None or not all("returns" in point for point in result["curve"]):
+            continue  # no per-episode returns (a trained-actor row) or no normalisation
+        low, high = reference
+        reached = [point for point in result["curve"] if (point.get("normalized_score") or -float("inf")) >= level]
+        if not reached:
+            continue
+        for point in result["curve"]:
+            if point["step"] >= reached[0]["step"]:
+                scores = [100.0 * (value - low) / (high - low) for value in point["returns"]]
+                counts[result["dataset"], result["method"]][0] += sum(score < level / 2 for score in scores)
+                counts[result["dataset"], result["method"]][1] += len(scores)
+    if not counts:
+        return []
+    lines = [
+        "",
+        "Evaluation episodes below half of the data's level, from each seed's first evaluation at the level on:",
+        "",
+        "| dataset | method | episodes below half | of |",
+        "| --- | --- | ---: | ---: |",
+    ]
+    for (dataset, method), (below, total) in sorted(counts.items()):
+        lines.append(f"| `{dataset}` | {method_label(method)} | {below} | {total} |")
+    return lines
+
+
 def report(results: list[dict], data_scores: dict[str, float], every: int) -> str:
     rows = data_level_rows(results, data_scores)
     lines = data_level_table(results, data_scores)[1:]  # the table.md block, without its leading blank line
@@ -59,6 +93,7 @@ def report(results: list[dict], data_scores: dict[str, float], every: int) -> st
             + "; ".join(f"`{d}` {m['mi']:.1f} against {m['maple']:.1f}" for d, m in pairs.items())
             + ").",
         ]
+    lines += fall_table(results, data_scores)
     lines += ["", f"Each seed's normalised score every {every:,} updates:", ""]
     for dataset in sorted({r["dataset"] for r in results}):
         group = sorted((r for r in results if r["dataset"] == dataset), key=lambda r: (r["method"], r.get("seed", 0)))

@@ -161,6 +161,8 @@ def test_averaged_actor_jobs_evaluate_the_trained_actor_beside_it(dataset, tmp_p
     listed = with_trained_actor_results([result])
     assert [r["method"] for r in listed] == ["none", "none:trained-actor"]
     assert listed[1]["final_return"] == last["trained_actor_mean_return"]
+    # the per-episode returns are the averaged actor's: the trained actor's row does not carry them
+    assert "returns" in listed[0]["curve"][-1] and "returns" not in listed[1]["curve"][-1]
     assert [r["method"] for r in with_trained_actor_results(listed)] == ["none", "none:trained-actor"]  # once
 
 

@@ -75,8 +75,10 @@ def with_trained_actor_results(results: list[dict[str, Any]]) -> list[dict[str, 
             continue
         if result.get("method", "").endswith(TRAINED_ACTOR_SUFFIX) or result.get("job_id") in derived:
             continue  # already the trained actor's, or listed with it
+        # the evaluation's per-episode returns and lengths are the averaged actor's: not carried over
+        per_episode = {"returns", "lengths", "std_return"}
         points = [
-            {key: value for key, value in point.items() if not key.startswith("trained_actor_")}
+            {key: value for key, value in point.items() if not key.startswith("trained_actor_") and key not in per_episode}
             | {"mean_return": point["trained_actor_mean_return"],
                "normalized_score": point.get("trained_actor_normalized_score")}
             for point in curve if "trained_actor_mean_return" in point
