@@ -103,8 +103,11 @@ def test_compiled_update_trains_the_networks_of_the_eager_one(tmp_path):
     code generation, which takes a minute at these sizes on a cold cache; ``benchmarks/compile_probe.py`` runs it.)"""
     options = dict(backend="aot_eager")
     settings = dict(bc_warmup_steps=10, actor_bc_coef=1.0)
+    th._dynamo.utils.counters.clear()
     compiled, eager = _trained({}, compile_update=options, **settings), _trained({}, **settings)
     assert compiled._compiled_update_graphs is not None and eager._compiled_update_graphs is None
+    assert not th._dynamo.utils.counters["graph_break"]  # the GRUs traced, each graph whole
+    assert not th._dynamo.config.allow_rnn  # set only while the update's graphs run
     for a, b in zip(compiled.policy.parameters(), eager.policy.parameters(), strict=True):
         th.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     compiled.save(tmp_path / "compiled.zip")

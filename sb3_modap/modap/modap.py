@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 import warnings
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import minari
@@ -32,6 +34,18 @@ from sb3_modap.modap.diagnostics import (
 from sb3_modap.modap.diversity import DiversityRegularizer, MutualInformationRegularizer, make_diversity_regularizer
 from sb3_modap.modap.policies import MlpGruPolicy, RecurrentActor, RecurrentCritic
 from sb3_modap.modap.sac import entropy_coefficient_step, make_entropy_coefficient
+
+
+def _tracing_rnns(compiled: Callable[..., Any]) -> Callable[..., Any]:
+    """``compiled`` called with dynamo tracing the GRUs instead of breaking the graph at each (``allow_rnn``, set only
+    around these calls: tracing happens at the first call and at recompilations)."""
+
+    @functools.wraps(compiled)
+    def call(*args: Any) -> Any:
+        with th._dynamo.config.patch(allow_rnn=True):
+            return compiled(*args)
+
+    return call
 
 
 class MoDAP(OfflineAlgorithm):
@@ -145,7 +159,7 @@ class MoDAP(OfflineAlgorithm):
     :param compile_update: run the SAC update's three graphs (actor pass, critic loss, actor loss) through
         ``torch.compile`` (``True``; or a dict of its keyword arguments, ``dict(mode="reduce-overhead")`` say): the
         first updates compile them (tens of seconds, and on the CPU a C++ compiler), the losses stay the same within
-        float tolerance (``docs/results.md``: 1.11x the update rate on one CPU thread at the ``cpu`` protocol's sizes)
+        float tolerance (``docs/results.md``: 1.04-1.11x the update rate on one CPU thread at the ``cpu`` protocol's sizes)
     :param _init_setup_model: whether to build the networks at creation
     """
 
@@ -467,9 +481,8 @@ class MoDAP(OfflineAlgorithm):
         if not self.compile_update:
             return graphs
         if self._compiled_update_graphs is None:
-            th._dynamo.config.allow_rnn = True  # trace the GRUs instead of breaking the graph at each
             options = self.compile_update if isinstance(self.compile_update, dict) else {}
-            actor_pass, critic_loss, actor_loss = (th.compile(graph, **options) for graph in graphs)
+            actor_pass, critic_loss, actor_loss = (_tracing_rnns(th.compile(graph, **options)) for graph in graphs)
             self._compiled_update_graphs = (actor_pass, critic_loss, actor_loss)
         return self._compiled_update_graphs
 
