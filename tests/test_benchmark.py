@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import minari
 import numpy as np
@@ -249,6 +250,31 @@ def test_build_suite_grid_and_ensembles(tmp_path):
     averaged, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), params={"actor_average_tau": 0.001})
     assert neutral[0].job_id == plain != averaged[0].job_id
     assert "actor_average_tau" not in resolved_settings({"actor_average_tau": 0.0})
+
+
+def test_job_and_ensemble_names_follow_the_defaults_inside_policy_and_dynamics_kwargs(tmp_path, monkeypatch):
+    """A default inside ``policy_kwargs`` that moves renames the jobs; one inside ``dynamics_kwargs`` renames the jobs
+    and their shared ensemble. At today's defaults nothing is added, so that the names of earlier suites stand."""
+    from sb3_modap.benchmark import spec
+
+    for protocol in spec.PROTOCOLS.values():
+        assert spec.with_moved_nested_defaults(protocol["kwargs"]) == protocol["kwargs"]
+    (job,), _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), protocol="cpu")
+    today = spec.nested_defaults
+
+    def moved(setting: str, key: str, value: Any) -> Any:
+        return lambda name: {**today(name), **({key: value} if name == setting else {})}
+
+    monkeypatch.setattr(spec, "nested_defaults", moved("policy_kwargs", "log_std_init", -2.0))
+    (policy_moved,), _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), protocol="cpu")
+    assert policy_moved.job_id != job.job_id and policy_moved.ensemble == job.ensemble
+    assert resolved_settings(policy_moved.kwargs)["policy_kwargs"]["log_std_init"] == -2.0
+    # set by the job, a setting is named as given, whatever the default
+    given = {**job.kwargs["policy_kwargs"], "log_std_init": -2.0}
+    assert resolved_settings({"policy_kwargs": given})["policy_kwargs"] == given
+    monkeypatch.setattr(spec, "nested_defaults", moved("dynamics_kwargs", "learning_rate", 3e-4))
+    (dynamics_moved,), _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), protocol="cpu")
+    assert dynamics_moved.job_id != job.job_id and dynamics_moved.ensemble != job.ensemble
 
 
 def test_protocols_keep_the_papers_algorithm_whatever_the_defaults(tmp_path):

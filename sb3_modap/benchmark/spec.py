@@ -107,12 +107,64 @@ def constructor_arguments() -> list[str]:
 _NAMED_ONLY_WHEN_SET = {"actor_average_tau": 0.0, "compile_update": False}
 
 
+# The defaults inside policy_kwargs and dynamics_kwargs when job and ensemble names began to digest them (0.2.0),
+# classes by their dotted names: a nested setting is named when a job sets it, or when its default has moved from
+# these, so that a change of such a default starts new jobs and ensembles while names made before stand.
+_NESTED_DEFAULTS_AT_NAMING: dict[str, dict[str, Any]] = {
+    "policy_kwargs": dict(
+        net_arch=None, activation_fn="torch.nn.modules.activation.ReLU", gru_hidden_size=128, log_std_init=-3.0,
+        clip_mean=2.0, n_critics=2, optimizer_class="torch.optim.adam.Adam", optimizer_kwargs=None,
+        keep_actor_average=False,
+    ),
+    "dynamics_kwargs": dict(
+        net_arch=[200, 200, 200, 200], activation_fn="torch.nn.modules.activation.SiLU", learning_rate=0.001,
+        weight_decay=7.5e-05, batch_size=256, holdout_ratio=0.2, max_epochs=None, max_epochs_since_update=5,
+        logstd_bound_coef=0.01,
+    ),
+}  # fmt: skip
+_NOT_NESTED_SETTINGS = {"n_models", "n_init_models", "obs_dim", "action_dim", "device"}  # MoDAP's own, or per run
+
+
+def nested_defaults(name: str) -> dict[str, Any]:
+    """Today's constructor defaults of what ``policy_kwargs`` (the ``MlpGruPolicy``) or ``dynamics_kwargs`` (the
+    ``DynamicsEnsemble``) configures."""
+    from sb3_modap.common.dynamics import DynamicsEnsemble
+    from sb3_modap.modap.policies import MlpGruPolicy
+
+    cls = {"policy_kwargs": MlpGruPolicy, "dynamics_kwargs": DynamicsEnsemble}[name]
+    parameters = inspect.signature(cls).parameters
+    return {key: p.default for key, p in parameters.items() if p.default is not p.empty and key not in _NOT_NESTED_SETTINGS}
+
+
+def _comparable(value: Any) -> Any:
+    if isinstance(value, type):
+        return f"{value.__module__}.{value.__qualname__}"
+    return list(value) if isinstance(value, tuple) else value
+
+
+def with_moved_nested_defaults(kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``kwargs`` with, inside ``policy_kwargs`` and ``dynamics_kwargs``, every default that a job does not set and
+    that has moved since ``_NESTED_DEFAULTS_AT_NAMING`` (``kwargs`` itself at those defaults)."""
+    out = dict(kwargs)
+    for name, at_naming in _NESTED_DEFAULTS_AT_NAMING.items():
+        given = dict(kwargs.get(name) or {})
+        moved = {
+            key: value
+            for key, value in nested_defaults(name).items()
+            if key not in given and (key not in at_naming or _comparable(value) != at_naming[key])
+        }
+        if moved:
+            out[name] = {**given, **moved}
+    return out
+
+
 def resolved_settings(kwargs: dict[str, Any]) -> dict[str, Any]:
     """
-    The settings a job runs with: ``kwargs`` over MoDAP's constructor defaults (not those inside ``policy_kwargs`` or
-    ``dynamics_kwargs``, nor the logging-only ``stats_window_size``, nor a setting of ``_NAMED_ONLY_WHEN_SET`` at its
-    neutral value), a regulariser given by name replaced by its own settings, so that a job's name changes when such
-    a default or the meaning of ``"mi"`` does.
+    The settings a job runs with: ``kwargs`` over MoDAP's constructor defaults (those inside ``policy_kwargs`` and
+    ``dynamics_kwargs`` where they moved since names digested them, :func:`with_moved_nested_defaults`; not the
+    logging-only ``stats_window_size``, nor a setting of ``_NAMED_ONLY_WHEN_SET`` at its neutral value), a regulariser
+    given by name replaced by its own settings, so that a job's name changes when such a default or the meaning of
+    ``"mi"`` does.
 
     :param kwargs: the job's constructor arguments
     :return: the settings, without those the suite sets itself
@@ -123,7 +175,7 @@ def resolved_settings(kwargs: dict[str, Any]) -> dict[str, Any]:
     parameters = inspect.signature(MoDAP).parameters
     ignored = {*_RESERVED, "stats_window_size"}
     settings = {name: p.default for name, p in parameters.items() if name not in ignored and p.default is not p.empty}
-    settings.update(kwargs)
+    settings.update(with_moved_nested_defaults(kwargs))
     for name, neutral in _NAMED_ONLY_WHEN_SET.items():
         if settings.get(name) == neutral:
             settings.pop(name)
@@ -350,7 +402,8 @@ def build_suite(
         if kwargs.get("n_models", 5) > kwargs.get("n_init_models", 7) and "n_init_models" not in {**params, **point}:
             kwargs["n_init_models"] = kwargs["n_models"] + 2
         ensemble_kwargs = {key: kwargs[key] for key in ENSEMBLE_KEYS if key in kwargs}
-        key = hashlib.sha1(canonical([dataset, ensemble_kwargs, ensemble_seed]).encode()).hexdigest()[:8]
+        named = {key: value for key, value in with_moved_nested_defaults(ensemble_kwargs).items() if key in ENSEMBLE_KEYS}
+        key = hashlib.sha1(canonical([dataset, named, ensemble_seed]).encode()).hexdigest()[:8]
         n_models, n_init = kwargs.get("n_models", 5), kwargs.get("n_init_models", 7)
         path = os.path.join(results_dir, "ensembles", f"{slug(dataset)}-{n_models}of{n_init}-{key}.pt")
         ensembles.setdefault(path, EnsembleSpec(dataset, ensemble_kwargs, path, ensemble_seed, device))
