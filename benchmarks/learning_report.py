@@ -22,9 +22,14 @@ import os
 from collections import defaultdict
 
 from sb3_modap.benchmark.job import read_json
-from sb3_modap.benchmark.report import data_level_rows, data_level_table, dataset_scores, with_trained_actor_results
+from sb3_modap.benchmark.report import (
+    data_level_rows,
+    data_level_table,
+    dataset_scores,
+    episodes_below_level,
+    with_trained_actor_results,
+)
 from sb3_modap.benchmark.spec import method_label
-from sb3_modap.common.d4rl import reference_scores
 from sb3_modap.common.save_util import atomic_path
 
 
@@ -47,34 +52,20 @@ def load_results(folders: list[str], point: str | None, min_steps: int = 0) -> l
 
 
 def fall_table(results: list[dict], data_scores: dict[str, float]) -> list[str]:
-    """Per dataset and method: the evaluation episodes, from each seed's first evaluation at the data's level on, that
-    scored below half of it (normalised), out of all of them. A mean over 5 episodes hides whether a dip is one episode
-    that failed (a fall, a flip) or a policy that got worse everywhere."""
-    counts: dict[tuple[str, str], list[int]] = defaultdict(lambda: [0, 0])
-    for result in results:
-        level, reference = data_scores.get(result["dataset"]), reference_scores(result.get("env_id"))
-        if level is None or reference is None or not all("returns" in point for point in result["curve"]):
-            continue  # no per-episode returns (a trained-actor row) or no normalisation
-        low, high = reference
-        reached = [point for point in result["curve"] if (point.get("normalized_score") or -float("inf")) >= level]
-        if not reached:
-            continue
-        for point in result["curve"]:
-            if point["step"] >= reached[0]["step"]:
-                scores = [100.0 * (value - low) / (high - low) for value in point["returns"]]
-                counts[result["dataset"], result["method"]][0] += sum(score < level / 2 for score in scores)
-                counts[result["dataset"], result["method"]][1] += len(scores)
-    if not counts:
+    rows = episodes_below_level(results, data_scores)
+    if not rows:
         return []
     lines = [
         "",
         "Evaluation episodes below half of the data's level, from each seed's first evaluation at the level on:",
         "",
-        "| dataset | method | episodes below half | of |",
-        "| --- | --- | ---: | ---: |",
+        "| dataset | sweep point | method | episodes below half | of |",
+        "| --- | --- | --- | ---: | ---: |",
     ]
-    for (dataset, method), (below, total) in sorted(counts.items()):
-        lines.append(f"| `{dataset}` | {method_label(method)} | {below} | {total} |")
+    for row in rows:
+        lines.append(
+            f"| `{row['dataset']}` | {row['point']} | {method_label(row['method'])} | {row['below']} | {row['episodes']} |"
+        )
     return lines
 
 

@@ -119,7 +119,7 @@ def main() -> None:
     cpu = th.device("cpu")
     models = {}
     default, loop = "fused Adam (default)", "per-tensor Adam"
-    for name, optimizer_kwargs in ((default, {"fused": True}), (loop, {})):
+    for name, optimizer_kwargs in ((default, {"fused": True}), (loop, {"fused": False})):
         kwargs = {**CPU_SIZES, "policy_kwargs": {**CPU_SIZES["policy_kwargs"], "optimizer_kwargs": optimizer_kwargs}}
         model = MoDAP("MlpGruPolicy", "Hopper-v5", dataset=dataset, diversity_regularizer=None, seed=0, device="cpu", **kwargs)
         model.learn(1)

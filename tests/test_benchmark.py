@@ -22,7 +22,13 @@ from sb3_modap import MoDAP
 from sb3_modap.benchmark import build_suite, parse_sweep, run_suite, write_reports
 from sb3_modap.benchmark.__main__ import main
 from sb3_modap.benchmark.job import saves_model_buffer
-from sb3_modap.benchmark.report import data_level_rows, dataset_scores, folder_results, with_trained_actor_results
+from sb3_modap.benchmark.report import (
+    data_level_rows,
+    dataset_scores,
+    episodes_below_level,
+    folder_results,
+    with_trained_actor_results,
+)
 from sb3_modap.benchmark.spec import resolved_settings
 from sb3_modap.common.data import load_offline_data
 from sb3_modap.common.dynamics import DynamicsEnsemble
@@ -167,6 +173,39 @@ def test_averaged_actor_jobs_evaluate_the_trained_actor_beside_it(dataset, tmp_p
     assert [r["method"] for r in with_trained_actor_results(listed)] == ["none", "none:trained-actor"]  # once
 
 
+def test_episodes_below_the_data_level_counted_from_when_a_seed_reached_it():
+    """Each episode is scored with its job's own normalisation (from its curve), counted from the seed's first
+    evaluation at the data's level on, per sweep point; a trained-actor row (no per-episode returns) counts nothing."""
+
+    def job(seed: int, returns: list[list[float]], scale: float) -> dict:
+        curve = [
+            dict(
+                step=10 * i,
+                returns=r,
+                mean_return=float(np.mean(r)),
+                normalized_score=scale * float(np.mean(r)),
+                trained_actor_mean_return=0.0,
+                trained_actor_normalized_score=0.0,
+            )
+            for i, r in enumerate(returns)
+        ]
+        return dict(job_id=f"j{seed}", dataset="d", method="mi", seed=seed, point={"x": 1}, status="done", curve=curve)
+
+    # level 40: seed 0 reaches it at step 10 (mean 50), then one episode of four is below 20; seed 1 (returns in
+    # other units, the same scores) the same; seed 2 never reaches it and counts nothing
+    results = [
+        job(0, [[0, 0], [100, 0], [100, 100]], 1.0),
+        job(1, [[0, 0], [10, 0], [10, 10]], 10.0),
+        job(2, [[0, 0], [10, 0], [20, 0]], 1.0),
+    ]
+    [row] = episodes_below_level(results, {"d": 40.0})
+    assert (row["point"], row["below"], row["episodes"]) == ("x=1", 2, 8)
+    assert episodes_below_level(results, {"d": 40.0}, fraction=0.1)[0]["below"] == 2  # 0 < 4: still below
+    assert episodes_below_level(results, {"d": 200.0}) == []  # no seed at the level
+    trained_actors = with_trained_actor_results(results)[3:]
+    assert len(trained_actors) == 3 and episodes_below_level(trained_actors, {"d": 40.0}) == []
+
+
 def test_failure_isolation_and_shared_ensemble(dataset, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("SB3_MODAP_OFFLINE", "1")
     fit, fits = DynamicsEnsemble.fit, []
@@ -249,6 +288,9 @@ def test_build_suite_grid_and_ensembles(tmp_path):
     neutral, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), params={"actor_average_tau": 0.0})
     averaged, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), params={"actor_average_tau": 0.001})
     assert neutral[0].job_id == plain != averaged[0].job_id
+    # a speed-only setting leaves the job as it is: it may resume compiled
+    compiled, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), params={"compile_update": True})
+    assert compiled[0].job_id == plain and compiled[0].kwargs["compile_update"] is True
     assert "actor_average_tau" not in resolved_settings({"actor_average_tau": 0.0})
 
 

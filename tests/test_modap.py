@@ -430,6 +430,7 @@ def test_penalty_in_units_of_the_data_uncertainty_and_uncertainty_cutoff(dataset
         (dict(rollout_uncertainty_quantile=1.5), r"rollout_uncertainty_quantile must be in \[0, 1\]"),
         (dict(rollout_uncertainty_quantile=True), "rollout_uncertainty_quantile must be a quantile"),
         (dict(n_models=4, n_init_models=3), "n_models"),
+        (dict(compile_update="max-autotune"), "compile_update must be True, False or a dict"),
         (dict(diversity_regularizer="entropy"), "diversity_regularizer"),
         (dict(real_ratio=1.5), "real_ratio"),
         (dict(rollout_length=0), "rollout_length"),

@@ -49,14 +49,14 @@ def test_saved_zip_keeps_its_algorithm_for_settings_added_later(version, tmp_pat
 
 
 @pytest.mark.parametrize("version", ["0.1.0", "0.2.0"])
-def test_saved_zip_trains_on_with_its_adam_state_under_the_fused_step(version):
-    """Zips saved with Adam's per-tensor loop load into today's default fused step with their moments and step counts,
-    and take a step from them."""
+def test_saved_zip_trains_on_with_its_adam_state_and_step(version):
+    """Zips saved with Adam's per-tensor loop load with their moments and step counts and train on with the loop
+    (their parameter groups carry it, whatever today's default), taking a step from the loaded state."""
     path = DATA / f"modap-{version}-pendulum.zip"
     model = MoDAP.load(path, device="cpu")
     for name in ("actor", "critic"):
         optimizer = getattr(model, name).optimizer
-        assert optimizer.defaults["fused"]
+        assert all(not group["fused"] for group in optimizer.param_groups)  # what Adam.step reads
         with zipfile.ZipFile(path) as archive:
             saved = th.load(io.BytesIO(archive.read(f"{name}.optimizer.pth")), weights_only=False)["state"]
         loaded = optimizer.state_dict()["state"]
@@ -83,12 +83,18 @@ def _trained(optimizer_kwargs: dict | None, learning_rate: float = 3e-4, **kwarg
     return model
 
 
-def test_fused_adam_update_matches_the_per_tensor_one():
-    """Adam's fused step (the default) trains the same networks as its per-tensor loop (``optimizer_kwargs={}``),
-    within float tolerance."""
-    fused, loop = _trained(None), _trained({})
-    assert fused.actor.optimizer.defaults["fused"] and fused.critic.optimizer.defaults["fused"]
-    assert not loop.actor.optimizer.defaults.get("fused") and not loop.critic.optimizer.defaults.get("fused")
+def _fused(model: MoDAP) -> list[bool]:
+    return [bool(group["fused"]) for name in ("actor", "critic") for group in getattr(model, name).optimizer.param_groups]
+
+
+def test_fused_adam_update_matches_the_per_tensor_one(tmp_path):
+    """Adam's fused step (the default, also beside other optimiser arguments) trains the same networks as its
+    per-tensor loop (``optimizer_kwargs=dict(fused=False)``), within float tolerance; a zip keeps its step."""
+    fused, loop = _trained(dict(eps=1e-8)), _trained(dict(fused=False))
+    assert all(_fused(fused)) and not any(_fused(loop))
+    for model, name in ((fused, "fused"), (loop, "loop")):
+        model.save(tmp_path / name)
+        assert _fused(MoDAP.load(tmp_path / name, device="cpu")) == _fused(model)
     for a, b in zip(fused.policy.parameters(), loop.policy.parameters(), strict=True):
         th.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     # and the comparison can fail: training moved the networks
@@ -104,8 +110,8 @@ def test_compiled_update_trains_the_networks_of_the_eager_one(tmp_path):
     options = dict(backend="aot_eager")
     settings = dict(bc_warmup_steps=10, actor_bc_coef=1.0)
     th._dynamo.utils.counters.clear()
-    compiled, eager = _trained({}, compile_update=options, **settings), _trained({}, **settings)
-    assert compiled._compiled_update_graphs is not None and eager._compiled_update_graphs is None
+    compiled, eager = _trained(None, compile_update=options, **settings), _trained(None, **settings)
+    assert th._dynamo.utils.counters["stats"]["unique_graphs"] >= 3  # dynamo captured the three graphs
     assert not th._dynamo.utils.counters["graph_break"]  # the GRUs traced, each graph whole
     assert not th._dynamo.config.allow_rnn  # set only while the update's graphs run
     for a, b in zip(compiled.policy.parameters(), eager.policy.parameters(), strict=True):
@@ -113,6 +119,10 @@ def test_compiled_update_trains_the_networks_of_the_eager_one(tmp_path):
     compiled.save(tmp_path / "compiled.zip")
     loaded = MoDAP.load(tmp_path / "compiled.zip", device="cpu")
     assert loaded.compile_update == options and loaded._compiled_update_graphs is None
+    loaded.learn(5, reset_num_timesteps=False)
+    assert loaded._compiled_update_graphs is not None
+    # a copy (deepcopy, pickle) compiles its own graphs: the original's call the original's networks
+    assert loaded.__getstate__()["_compiled_update_graphs"] is None
 
 
 def test_critic_and_encoder_shortcuts_equal_the_sb3_modules():

@@ -144,6 +144,50 @@ def data_level_rows(
     return rows
 
 
+def _episode_normalisation(curve: list[dict[str, Any]]) -> tuple[float, float] | None:
+    """``(scale, offset)`` of the job's own normalisation (``score = scale * return + offset``), from two evaluations
+    of its curve with different mean returns; ``None`` when it has no two such."""
+    scored = {p["mean_return"]: p["normalized_score"] for p in curve if p.get("normalized_score") is not None}
+    if len(scored) < 2:
+        return None
+    (low_return, low_score), (high_return, high_score) = min(scored.items()), max(scored.items())
+    scale = (high_score - low_score) / (high_return - low_return)
+    return scale, low_score - scale * low_return
+
+
+def episodes_below_level(
+    results: list[dict[str, Any]], data_scores: dict[str, float], fraction: float = 0.5
+) -> list[dict[str, Any]]:
+    """
+    Per (dataset, sweep point, method): the evaluation episodes, from each seed's first evaluation at the data's level
+    on, whose normalised return is below ``fraction`` of that level, out of all of them. A mean over a few episodes
+    hides whether a dip is one episode that failed (a fall, a flip) or a policy that got worse everywhere.
+
+    :param results: the job results (those without per-episode returns, the trained-actor rows, are left out)
+    :param data_scores: the behaviour data's normalised return per dataset (:func:`dataset_scores`)
+    :param fraction: of the data's level
+    :return: one dict per group: ``dataset``, ``point``, ``method``, ``below``, ``episodes``
+    """
+    rows = []
+    for (dataset, point, method), group in _groups(results).items():
+        level = data_scores.get(dataset)
+        below = episodes = 0
+        for result in group:
+            curve = sorted(result["curve"], key=lambda p: p["step"])
+            normalisation = _episode_normalisation(curve)
+            if level is None or normalisation is None or not all("returns" in p for p in curve):
+                continue
+            reached = [p["step"] for p in curve if p.get("normalized_score") is not None and p["normalized_score"] >= level]
+            scale, offset = normalisation
+            for p in curve:
+                if reached and p["step"] >= reached[0]:
+                    below += sum(scale * value + offset < fraction * level for value in p["returns"])
+                    episodes += len(p["returns"])
+        if episodes:
+            rows.append(dict(dataset=dataset, point=point, method=method, below=below, episodes=episodes))
+    return rows
+
+
 def data_level_table(results: list[dict[str, Any]], data_scores: dict[str, float]) -> list[str]:
     """The markdown of :func:`data_level_rows` (none without a data level), as in ``table.md``."""
     rows = data_level_rows(results, data_scores)

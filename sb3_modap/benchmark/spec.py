@@ -104,7 +104,7 @@ def constructor_arguments() -> list[str]:
 
 # MoDAP settings added after the job names digested the defaults, whose default leaves a run as it was: named only
 # when set, so that a suite's jobs keep their names (and resume) across the upgrade
-_NAMED_ONLY_WHEN_SET = {"actor_average_tau": 0.0, "compile_update": False}
+_NAMED_ONLY_WHEN_SET = {"actor_average_tau": 0.0}
 
 
 # The defaults inside policy_kwargs and dynamics_kwargs when job and ensemble names began to digest them (0.2.0),
@@ -162,7 +162,8 @@ def resolved_settings(kwargs: dict[str, Any]) -> dict[str, Any]:
     """
     The settings a job runs with: ``kwargs`` over MoDAP's constructor defaults (those inside ``policy_kwargs`` and
     ``dynamics_kwargs`` where they moved since names digested them, :func:`with_moved_nested_defaults`; not the
-    logging-only ``stats_window_size``, nor a setting of ``_NAMED_ONLY_WHEN_SET`` at its neutral value), a regulariser
+    logging-only ``stats_window_size`` and speed-only ``compile_update``, nor a setting of ``_NAMED_ONLY_WHEN_SET`` at
+    its neutral value), a regulariser
     given by name replaced by its own settings, so that a job's name changes when such a default or the meaning of
     ``"mi"`` does.
 
@@ -173,9 +174,10 @@ def resolved_settings(kwargs: dict[str, Any]) -> dict[str, Any]:
     from sb3_modap.modap.diversity import make_diversity_regularizer
 
     parameters = inspect.signature(MoDAP).parameters
-    ignored = {*_RESERVED, "stats_window_size"}
+    ignored = {*_RESERVED, "stats_window_size", "compile_update"}  # logging, speed: a job is the same job
     settings = {name: p.default for name, p in parameters.items() if name not in ignored and p.default is not p.empty}
     settings.update(with_moved_nested_defaults(kwargs))
+    settings.pop("compile_update", None)  # set or not, the same job: it may resume compiled
     for name, neutral in _NAMED_ONLY_WHEN_SET.items():
         if settings.get(name) == neutral:
             settings.pop(name)

@@ -47,6 +47,16 @@ def check_uncertainty_settings(normalization: Any, quantile: Any) -> tuple[str |
     return normalization, as_float("rollout_uncertainty_quantile", quantile, 0.0, 1.0, False, False)
 
 
+def check_compile_update(value: Any) -> bool | dict[str, Any]:
+    """``value`` if it is a valid ``compile_update`` (a bool, or a dict of ``torch.compile`` keyword arguments); raises
+    ``ValueError`` otherwise."""
+    if isinstance(value, bool | dict):
+        return value
+    raise ValueError(
+        f"compile_update must be True, False or a dict of torch.compile arguments (dict(mode='max-autotune')), got {value!r}"
+    )
+
+
 def check_arguments(arguments: dict[str, Any]) -> dict[str, Any]:
     """The constructor arguments that have a range or a set of values, checked (integral floats become ints); raises
     ``ValueError`` naming the bad one."""
@@ -58,6 +68,7 @@ def check_arguments(arguments: dict[str, Any]) -> dict[str, Any]:
     if horizon is not None and checked["rollout_horizon"] % checked["rollout_length"]:
         raise ValueError(f"rollout_horizon must be a multiple of rollout_length={checked['rollout_length']}, got {horizon!r}")
     checked["diversity_starts"] = check_diversity_starts(arguments["diversity_starts"])
+    checked["compile_update"] = check_compile_update(arguments["compile_update"])
     checked["uncertainty_normalization"], checked["rollout_uncertainty_quantile"] = check_uncertainty_settings(
         arguments["uncertainty_normalization"], arguments["rollout_uncertainty_quantile"]
     )

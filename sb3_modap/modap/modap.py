@@ -23,7 +23,12 @@ from sb3_modap.common.recurrent.buffers import OfflineSegmentBuffer
 from sb3_modap.common.rollout import RolloutSource, model_rollout
 from sb3_modap.common.termination import TerminationFn, get_termination_fn
 from sb3_modap.common.type_aliases import SegmentSamples, TransitionSamples
-from sb3_modap.modap.arguments import check_arguments, check_diversity_starts, check_uncertainty_settings
+from sb3_modap.modap.arguments import (
+    check_arguments,
+    check_compile_update,
+    check_diversity_starts,
+    check_uncertainty_settings,
+)
 from sb3_modap.modap.diagnostics import (
     fidelity_summary,
     mean_statistics,
@@ -157,9 +162,11 @@ class MoDAP(OfflineAlgorithm):
         diagnostic) changes nothing else of the training; the rollout settings (``rollout_horizon``, the penalty, its
         normalisation and the cut-off) are then the source's to apply. Not saved: pass it to ``load`` again
     :param compile_update: run the SAC update's three graphs (actor pass, critic loss, actor loss) through
-        ``torch.compile`` (``True``; or a dict of its keyword arguments, ``dict(mode="reduce-overhead")`` say): the
-        first updates compile them (tens of seconds, and on the CPU a C++ compiler), the losses stay the same within
-        float tolerance (``docs/results.md``: 1.04-1.11x the update rate on one CPU thread at the ``cpu`` protocol's sizes)
+        ``torch.compile`` (``True``, or a dict of its keyword arguments): the first updates compile them (from a few
+        seconds with inductor's cache warm to about a minute without; on the CPU it needs a C++ compiler), the
+        losses stay the same within float tolerance (``docs/results.md``: 1.04-1.11x the update rate on one CPU
+        thread at the ``cpu`` protocol's sizes; not measured on a GPU). Saved with the model: on a machine without
+        a compiler, ``load(path, compile_update=False)``
     :param _init_setup_model: whether to build the networks at creation
     """
 
@@ -282,8 +289,9 @@ class MoDAP(OfflineAlgorithm):
         self.termination_fn = termination_fn
         self.diversity_probe = bool(diversity_probe)
         self.rollout_source = rollout_source
-        self.compile_update = compile_update if isinstance(compile_update, dict) else bool(compile_update)
-        self._compiled_update_graphs: tuple[Any, Any, Any] | None = None
+        self.compile_update = args["compile_update"]
+        # the compiled graphs and the options they were compiled with (not saved: a loaded model compiles again)
+        self._compiled_update_graphs: tuple[str, tuple[Any, Any, Any]] | None = None
         self._pretrained_dynamics = DynamicsEnsemble.load(dynamics, device="cpu") if isinstance(dynamics, str) else dynamics
         # the last model update's statistics (also logged under dynamics/)
         self.dynamics_stats: dict[str, float] = {}
@@ -474,17 +482,22 @@ class MoDAP(OfflineAlgorithm):
             if values:
                 self.record_on_device(f"train/{name}", th.stack(values).mean())
 
+    def __getstate__(self) -> dict[str, Any]:
+        # the compiled graphs call this object's networks: a copy (deepcopy, pickle) compiles its own
+        return {**self.__dict__, "_compiled_update_graphs": None}
+
     def _update_graphs(self) -> tuple[Any, Any, Any]:
         """The update's three graphs (:meth:`_actor_pass`, :meth:`_critic_loss`, :meth:`_actor_loss`), compiled once
         with ``torch.compile`` when ``compile_update`` is set."""
         graphs = (self._actor_pass, self._critic_loss, self._actor_loss)
-        if not self.compile_update:
+        compile_update = check_compile_update(self.compile_update)  # load(path, compile_update=...) sets it unchecked
+        if compile_update is False:
             return graphs
-        if self._compiled_update_graphs is None:
-            options = self.compile_update if isinstance(self.compile_update, dict) else {}
+        options = {} if compile_update is True else compile_update
+        if self._compiled_update_graphs is None or self._compiled_update_graphs[0] != repr(options):
             actor_pass, critic_loss, actor_loss = (_tracing_rnns(th.compile(graph, **options)) for graph in graphs)
-            self._compiled_update_graphs = (actor_pass, critic_loss, actor_loss)
-        return self._compiled_update_graphs
+            self._compiled_update_graphs = (repr(options), (actor_pass, critic_loss, actor_loss))
+        return self._compiled_update_graphs[1]
 
     def _actor_pass(self, batch: SegmentSamples) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
         """The GRU inputs ``[s_t, a_{t-1}]`` (t = 0..k, read by all three encoders), the actor's latent states and one
@@ -529,8 +542,9 @@ class MoDAP(OfflineAlgorithm):
         n_real: int,
         warming_up: bool,
     ) -> tuple[th.Tensor, th.Tensor | None, th.Tensor | None]:
-        """The actor's loss (by the critics as just updated), its BC term and the warm start's NLL (``None`` when
-        not computed, both detached)."""
+        """The actor's loss (by the critics' heads as just updated, on their encoder's latent states from before the
+        step, detached), its BC term and the warm start's NLL (``None`` when not computed, both detached). Compiled,
+        its backward also computes the critics' weight gradients, which the eager update skips."""
         obs, mask = batch.observations[:, :-1], batch.masks
         if warming_up:
             # the warm start: every segment is real, the actor imitates the data's actions

@@ -20,6 +20,13 @@ from torch import nn
 SATURATION_MARGIN = 1e-3
 
 
+def _fused_adam_supported() -> bool:
+    """Whether this torch has Adam's fused step for both the CPU and CUDA (the CPU's came with torch 2.4)."""
+    from torch.utils._foreach_utils import _get_fused_kernels_supported_devices
+
+    return {"cpu", "cuda"} <= set(_get_fused_kernels_supported_devices())
+
+
 class GruEncoder(nn.Module):
     """
     Encodes the history into ``z_t = GRU([s_t, a_{t-1}], z_{t-1})``, with ``z_{-1} = 0`` and ``a_{-1} = 0``.
@@ -159,8 +166,10 @@ class MlpGruPolicy(BasePolicy):
     :param clip_mean: clip the Gaussian mean of the actor (SB3 SAC's default)
     :param n_critics: number of critics
     :param optimizer_class: optimizer of the actor and the critics
-    :param optimizer_kwargs: its keyword arguments, except the learning rate (``None``: ``{"fused": True}`` for Adam
-        and AdamW, their fused step; ``{}``: their per-tensor loop)
+    :param optimizer_kwargs: its keyword arguments, except the learning rate. Adam and AdamW take their fused step
+        unless these set ``fused`` or ``foreach`` (``dict(fused=False)``: the per-tensor loop) or torch has no fused
+        step for both the CPU and CUDA. A zip keeps the step it was saved with: its optimiser's parameter groups
+        carry it (zips of 0.1.0 and 0.2.0 train on with the loop)
     :param keep_actor_average: keep ``actor_average``, an average of the actor's weights that :meth:`predict` acts
         with (the algorithm updates it, :meth:`set_actor_average`; rollouts and the losses use ``actor``)
     """
@@ -185,10 +194,11 @@ class MlpGruPolicy(BasePolicy):
         optimizer_kwargs: dict[str, Any] | None = None,
         keep_actor_average: bool = False,
     ):
-        if optimizer_kwargs is None and optimizer_class in (th.optim.Adam, th.optim.AdamW):
+        optimizer_kwargs = dict(optimizer_kwargs or {})
+        if optimizer_class in (th.optim.Adam, th.optim.AdamW) and not {"fused", "foreach"} & set(optimizer_kwargs):
             # Adam's fused step: 1.04-1.07x the update rate of its per-tensor loop at the `cpu` protocol's sizes
-            # (benchmarks/update_profile.py); optimizer_kwargs={} chooses the loop (zips keep what they were saved with)
-            optimizer_kwargs = {"fused": True}
+            # (benchmarks/update_profile.py), where torch has it for the CPU and CUDA (2.4 on)
+            optimizer_kwargs["fused"] = _fused_adam_supported()
         super().__init__(
             observation_space,
             action_space,
