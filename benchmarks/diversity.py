@@ -56,7 +56,11 @@ METHODS = {
     "mi_literal": lambda args: "mi_literal",  # Eq. 4 as written (0.1.0's "mi")
     # the default scoring
     "mi": lambda args: MutualInformationRegularizer(
-        rollout_length=args.mi_rollout_length, temperature=args.temperature, scoring=args.scoring
+        rollout_length=args.mi_rollout_length,
+        temperature=args.temperature,
+        scoring=args.scoring,
+        action_source=args.action_source,
+        first_scored_step=args.first_scored_step,
     ),
 }
 
@@ -75,6 +79,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--real-ratio", type=float, default=0.05, help="MoDAP's real_ratio (the recorded tables: 0.05)")
     parser.add_argument("--actor-bc-coef", type=float, default=0.0, help="MoDAP's actor_bc_coef (the tables: 0)")
     parser.add_argument("--scoring", default="epistemic", choices=["epistemic", "whitened"], help="of the mi method")
+    parser.add_argument("--action-source", default="policy", choices=["policy", "uniform"], help="of the MI rollouts")
+    parser.add_argument("--first-scored-step", type=int, default=1, help="of the MI rollouts (0: score the first too)")
     parser.add_argument("--mi-rollout-length", type=int, default=None, help="k of the MI rollouts (default: --rollout-length)")
     parser.add_argument("--rollout-length", type=int, default=5, help="k of the SAC segments")
     parser.add_argument("--rollout-horizon", type=int, default=None, help="steps of each model rollout (a multiple of k)")

@@ -149,6 +149,37 @@ def test_gradients_reach_the_elites_not_the_policy() -> None:
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in policy.parameters())
 
 
+def test_uniform_actions_leave_the_actor_out_and_fill_the_action_space(monkeypatch) -> None:
+    """``action_source="uniform"`` rolls out with actions drawn uniformly in the action space (the actor is not
+    called), and its loss still reaches the elites; ``"policy"`` calls the actor; another value is refused."""
+    th.manual_seed(0)
+    ensemble = DynamicsEnsemble(OBS_DIM, ACT_DIM, n_init_models=4, n_models=3, net_arch=[16], device="cpu")
+    ensemble.obs_low.fill_(-10.0), ensemble.obs_high.fill_(10.0)
+    ensemble.reward_low.fill_(-10.0), ensemble.reward_high.fill_(10.0)
+    ensemble.holdout_mse_by_dim.fill_(0.1)
+    policy, start = make_policy(), make_start(th.randn(256, OBS_DIM))
+    seen: list[th.Tensor] = []
+    step = ensemble.step
+    monkeypatch.setattr(ensemble, "step", lambda obs, action, *args: seen.append(action) or step(obs, action, *args))
+    actor_calls: list[int] = []
+    actor_step = policy.actor.step
+    monkeypatch.setattr(policy.actor, "step", lambda *args: actor_calls.append(1) or actor_step(*args))
+    loss, _ = MutualInformationRegularizer(rollout_length=K, action_source="uniform").loss(ensemble, policy, start)
+    loss.backward()
+    assert not actor_calls and ensemble.output_layer.weight.grad.abs().sum() > 0
+    actions = th.cat(seen)
+    low, high = th.as_tensor(policy.action_space.low), th.as_tensor(policy.action_space.high)
+    assert (actions >= low).all() and (actions <= high).all()
+    assert (actions.amin(0) < low + 0.1 * (high - low)).all() and (actions.amax(0) > high - 0.1 * (high - low)).all()
+    MutualInformationRegularizer(rollout_length=K).loss(ensemble, policy, start)
+    assert len(actor_calls) == K
+    with pytest.raises(ValueError, match="action_source must be one of"):
+        MutualInformationRegularizer(action_source="random")
+    # named jobs: the paper's value is left out of the settings, as before the option existed
+    assert "action_source" not in MutualInformationRegularizer().get_settings()
+    assert MutualInformationRegularizer(action_source="uniform").get_settings()["action_source"] == "uniform"
+
+
 def test_steps_after_termination_do_not_count() -> None:
     ensemble, _ = gaussian_ensemble(np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]]), logstd=-0.7)
     start, policy = make_start(th.zeros(4000, OBS_DIM)), make_policy()

@@ -102,9 +102,13 @@ class MutualInformationRegularizer(DiversityRegularizer):
     :param first_scored_step: steps before it are generated but not scored (``1``: not the steps taken from the
         dataset's own states, where ``L_MLE`` already holds the models; the last step is always scored)
     :param obs_margin: deprecated name of ``obs_clip_margin``
+    :param action_source: the rollouts' actions: ``"policy"`` (the current actor's, the paper's) or ``"uniform"``
+        (uniform in the action space: each step, the first included, is then off the data's actions, where
+        ``L_MLE`` and the fidelity trust region say nothing)
     """
 
     SCORINGS = ("epistemic", "literal", "whitened")
+    ACTION_SOURCES = ("policy", "uniform")
     WHITENED_TEMPERATURE = 0.1
 
     def __init__(
@@ -117,6 +121,7 @@ class MutualInformationRegularizer(DiversityRegularizer):
         detach_states: bool = True,
         first_scored_step: int = 1,
         obs_margin: float | None = None,
+        action_source: str = "policy",
     ):
         if obs_margin is not None:
             warnings.warn("obs_margin is deprecated: use obs_clip_margin", DeprecationWarning, stacklevel=2)
@@ -127,6 +132,8 @@ class MutualInformationRegularizer(DiversityRegularizer):
             temperature = self.WHITENED_TEMPERATURE if scoring == "whitened" else 1.0
         if not temperature > 0:
             raise ValueError(f"temperature must be > 0, got {temperature!r}")
+        if action_source not in self.ACTION_SOURCES:
+            raise ValueError(f"action_source must be one of {self.ACTION_SOURCES}, got {action_source!r}")
         self.rollout_length = rollout_length
         self.log_prob_clip = log_prob_clip
         self.obs_clip_margin = obs_clip_margin
@@ -134,6 +141,7 @@ class MutualInformationRegularizer(DiversityRegularizer):
         self.temperature = float(temperature)
         self.detach_states = detach_states
         self.first_scored_step = first_scored_step
+        self.action_source = action_source
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         # zips written by 0.1.0 pickled the margin under its old name, and scored literally
@@ -143,13 +151,17 @@ class MutualInformationRegularizer(DiversityRegularizer):
         state.setdefault("temperature", 1.0)
         state.setdefault("detach_states", False)
         state.setdefault("first_scored_step", 0)
+        state.setdefault("action_source", "policy")
         self.__dict__.update(state)
 
     def __getstate__(self) -> dict[str, Any]:
         return {key: value for key, value in self.__dict__.items() if key != "_checked"}
 
     def get_settings(self) -> dict[str, Any]:
-        return self.__getstate__()
+        settings = self.__getstate__()
+        if settings.get("action_source") == "policy":
+            settings.pop("action_source")  # added later at the paper's value: the names of earlier jobs stand
+        return settings
 
     def check(self, dynamics: DynamicsEnsemble) -> None:
         if self.scoring != "epistemic":
@@ -203,8 +215,11 @@ class MutualInformationRegularizer(DiversityRegularizer):
         alive = th.ones(n_models, batch, device=device)
         log_lik = th.zeros(n_models, n_models, batch, device=device)  # (generator m, scorer m', batch)
         for t in range(k):
-            with th.no_grad():
-                scaled_action, hidden = policy.actor.step(obs.detach(), previous, hidden)
+            if self.action_source == "uniform":
+                scaled_action = th.rand_like(previous) * 2.0 - 1.0
+            else:
+                with th.no_grad():
+                    scaled_action, hidden = policy.actor.step(obs.detach(), previous, hidden)
             action = policy.unscale_action_tensor(scaled_action)
             # every elite scores every trajectory's step: mean, logstd (scorer, generator * batch, out)
             step = dynamics.step(obs, action, generator_index, self.obs_clip_margin)
