@@ -288,6 +288,15 @@ def test_build_suite_grid_and_ensembles(tmp_path):
     neutral, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), params={"actor_average_tau": 0.0})
     averaged, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), params={"actor_average_tau": 0.001})
     assert neutral[0].job_id == plain != averaged[0].job_id
+    # a regulariser given as an instance is named by its settings: the same settings, the same job, in any process
+    from sb3_modap.modap.diversity import MutualInformationRegularizer
+
+    by_instance = resolved_settings({"diversity_regularizer": MutualInformationRegularizer()})
+    assert by_instance == resolved_settings({"diversity_regularizer": MutualInformationRegularizer()})
+    assert by_instance == resolved_settings({"diversity_regularizer": "mi"})  # "mi" is this instance
+    uniform = resolved_settings({"diversity_regularizer": MutualInformationRegularizer(action_source="uniform")})
+    assert uniform["diversity_regularizer"][1]["action_source"] == "uniform"
+    assert "action_source" not in resolved_settings({"diversity_regularizer": "mi"})["diversity_regularizer"][1]
     # a speed-only setting leaves the job as it is: it may resume compiled
     compiled, _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), params={"compile_update": True})
     assert compiled[0].job_id == plain and compiled[0].kwargs["compile_update"] is True
@@ -301,6 +310,10 @@ def test_job_and_ensemble_names_follow_the_defaults_inside_policy_and_dynamics_k
 
     for protocol in spec.PROTOCOLS.values():
         assert spec.with_moved_nested_defaults(protocol["kwargs"]) == protocol["kwargs"]
+    assert spec.with_moved_nested_defaults({}) == {}
+    for name, at_naming in spec._NESTED_DEFAULTS_AT_NAMING.items():
+        # a new constructor argument would be named in every job from now on: record its neutral default there
+        assert set(spec.nested_defaults(name)) == set(at_naming), name
     (job,), _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), protocol="cpu")
     today = spec.nested_defaults
 

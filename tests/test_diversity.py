@@ -175,8 +175,6 @@ def test_uniform_actions_leave_the_actor_out_and_fill_the_action_space(monkeypat
     assert len(actor_calls) == K
     with pytest.raises(ValueError, match="action_source must be one of"):
         MutualInformationRegularizer(action_source="random")
-    # named jobs: the paper's value is left out of the settings, as before the option existed
-    assert "action_source" not in MutualInformationRegularizer().get_settings()
     assert MutualInformationRegularizer(action_source="uniform").get_settings()["action_source"] == "uniform"
 
 
@@ -219,6 +217,7 @@ def test_old_margin_name_still_works() -> None:
     restored = pickle.loads(pickle.dumps(old))
     assert restored.obs_clip_margin == 0.25 and "obs_margin" not in restored.get_settings()
     assert restored.scoring == "literal"  # what 0.1.0 trained with: never changed silently
+    assert restored.action_source == "policy"  # the actor's actions, as every version before the option
     with pytest.raises(ValueError, match="scoring"):
         MutualInformationRegularizer(scoring="entropy")
 

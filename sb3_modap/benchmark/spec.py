@@ -114,7 +114,6 @@ _NESTED_DEFAULTS_AT_NAMING: dict[str, dict[str, Any]] = {
     "policy_kwargs": dict(
         net_arch=None, activation_fn="torch.nn.modules.activation.ReLU", gru_hidden_size=128, log_std_init=-3.0,
         clip_mean=2.0, n_critics=2, optimizer_class="torch.optim.adam.Adam", optimizer_kwargs=None,
-        keep_actor_average=False,
     ),
     "dynamics_kwargs": dict(
         net_arch=[200, 200, 200, 200], activation_fn="torch.nn.modules.activation.SiLU", learning_rate=0.001,
@@ -122,7 +121,10 @@ _NESTED_DEFAULTS_AT_NAMING: dict[str, dict[str, Any]] = {
         logstd_bound_coef=0.01,
     ),
 }  # fmt: skip
-_NOT_NESTED_SETTINGS = {"n_models", "n_init_models", "obs_dim", "action_dim", "device"}  # MoDAP's own, or per run
+# MoDAP's own settings, per-run ones, and keep_actor_average (MoDAP sets it from actor_average_tau)
+_NOT_NESTED_SETTINGS = {"n_models", "n_init_models", "obs_dim", "action_dim", "device", "keep_actor_average"}
+# regulariser settings added later, at the value that leaves a regulariser as it was: named only when set
+_REGULARIZER_NAMED_ONLY_WHEN_SET = {"action_source": "policy"}
 
 
 def nested_defaults(name: str) -> dict[str, Any]:
@@ -171,20 +173,29 @@ def resolved_settings(kwargs: dict[str, Any]) -> dict[str, Any]:
     :return: the settings, without those the suite sets itself
     """
     from sb3_modap import MoDAP
-    from sb3_modap.modap.diversity import make_diversity_regularizer
+    from sb3_modap.modap.diversity import DiversityRegularizer, make_diversity_regularizer
 
     parameters = inspect.signature(MoDAP).parameters
-    ignored = {*_RESERVED, "stats_window_size", "compile_update"}  # logging, speed: a job is the same job
+    ignored = {*_RESERVED, "stats_window_size"}
     settings = {name: p.default for name, p in parameters.items() if name not in ignored and p.default is not p.empty}
     settings.update(with_moved_nested_defaults(kwargs))
-    settings.pop("compile_update", None)  # set or not, the same job: it may resume compiled
+    settings.pop("compile_update", None)  # speed only, set or not: the same job
     for name, neutral in _NAMED_ONLY_WHEN_SET.items():
         if settings.get(name) == neutral:
             settings.pop(name)
     regularizer = settings.get("diversity_regularizer")
-    if isinstance(regularizer, str):
+    if isinstance(regularizer, str | DiversityRegularizer):
+        # a name or an instance by its settings (an instance's repr would hold its address: a new name each run)
         instance = make_diversity_regularizer(regularizer, settings.get("obs_clip_margin", 0.1))
-        settings["diversity_regularizer"] = None if instance is None else [type(instance).__name__, instance.get_settings()]
+        if instance is None:
+            settings["diversity_regularizer"] = None
+        else:
+            own = {
+                key: value
+                for key, value in instance.get_settings().items()
+                if _REGULARIZER_NAMED_ONLY_WHEN_SET.get(key, object()) != value
+            }
+            settings["diversity_regularizer"] = [type(instance).__name__, own]
     return settings
 
 

@@ -103,8 +103,8 @@ class MutualInformationRegularizer(DiversityRegularizer):
         dataset's own states, where ``L_MLE`` already holds the models; the last step is always scored)
     :param obs_margin: deprecated name of ``obs_clip_margin``
     :param action_source: the rollouts' actions: ``"policy"`` (the current actor's, the paper's) or ``"uniform"``
-        (uniform in the action space: each step, the first included, is then off the data's actions, where
-        ``L_MLE`` and the fidelity trust region say nothing)
+        (uniform in the action space: every step is then off the data's actions, where ``L_MLE`` and the fidelity
+        trust region say nothing; pass ``first_scored_step=0`` to score the first step too)
     """
 
     SCORINGS = ("epistemic", "literal", "whitened")
@@ -158,10 +158,7 @@ class MutualInformationRegularizer(DiversityRegularizer):
         return {key: value for key, value in self.__dict__.items() if key != "_checked"}
 
     def get_settings(self) -> dict[str, Any]:
-        settings = self.__getstate__()
-        if settings.get("action_source") == "policy":
-            settings.pop("action_source")  # added later at the paper's value: the names of earlier jobs stand
-        return settings
+        return self.__getstate__()
 
     def check(self, dynamics: DynamicsEnsemble) -> None:
         if self.scoring != "epistemic":

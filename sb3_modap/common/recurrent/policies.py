@@ -22,8 +22,10 @@ SATURATION_MARGIN = 1e-3
 
 def _fused_adam_supported() -> bool:
     """Whether this torch has Adam's fused step for both the CPU and CUDA (the CPU's came with torch 2.4)."""
-    from torch.utils._foreach_utils import _get_fused_kernels_supported_devices
-
+    try:
+        from torch.utils._foreach_utils import _get_fused_kernels_supported_devices
+    except ImportError:  # a private helper of torch's: without it, the per-tensor loop
+        return False
     return {"cpu", "cuda"} <= set(_get_fused_kernels_supported_devices())
 
 
