@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import csv
 import math
 import os
@@ -278,6 +279,19 @@ def test_reproducible_under_seed(dataset):
         model.learn(40)
         runs.append(params_of(model))
     assert all(th.equal(a, b) for a, b in zip(*runs))
+
+
+def test_deepcopy_of_a_trained_model_acts_and_trains_on_alone(dataset):
+    """A trained model copies (``copy.deepcopy``, as Optuna callbacks and best-model trackers do): the copy acts as the
+    original, and training it leaves the original's networks as they were."""
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **TINY)
+    model.learn(40)
+    copied = copy.deepcopy(model)
+    np.testing.assert_array_equal(rollout_actions(model), rollout_actions(copied))
+    original = params_of(model)
+    copied.learn(20, reset_num_timesteps=False)
+    assert all(th.equal(a, b) for a, b in zip(original, params_of(model)))
+    assert any(not th.equal(a, b) for a, b in zip(original, params_of(copied)))
 
 
 def test_pretrained_dynamics_is_shared_not_changed(dataset, tmp_path):

@@ -1,5 +1,6 @@
 """The SAC update's implementation choices keep its numbers, and zips saved by earlier versions act as they did."""
 
+import importlib.util
 import io
 import zipfile
 from pathlib import Path
@@ -72,6 +73,35 @@ def test_saved_zip_trains_on_with_its_adam_state_and_step(version):
         assert all(not th.equal(a, b) for a, b in zip(before, params, strict=True))
         stepped = optimizer.state_dict()["state"]
         assert all(stepped[key]["step"].item() == state["step"].item() + 1 for key, state in saved.items())
+
+
+def _update_reference() -> Any:
+    spec = importlib.util.spec_from_file_location("make_update_reference", DATA / "make_update_reference.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_update_of_a_saved_zip_gives_the_losses_and_networks_of_0_2_0():
+    """Three updates of the 0.2.0 zip on a fixed minibatch give the losses and parameters that 0.2.0's code gave
+    (``make_update_reference.py``, run from 0.2.0's checkout): today's update, split into its graphs, computes the
+    same numbers. (0.1.0's update drew the actor's samples in another order, so its own numbers differ.)"""
+    reference = np.load(DATA / "modap-0.2.0-pendulum-update.npz")
+    replay = _update_reference()
+    arrays = {key.split("/", 1)[1]: reference[key] for key in reference.files if key.startswith("batch/")}
+    model = MoDAP.load(DATA / "modap-0.2.0-pendulum.zip", device="cpu")
+    before = {name: value.detach().clone() for name, value in model.policy.state_dict().items()}
+    losses, params = replay.train_on(model, arrays)
+    for name in replay.LOSSES:
+        assert losses[name] == pytest.approx(float(reference[f"loss/{name}"]), rel=1e-6, abs=1e-7), name
+    assert params.keys() == {key.split("/", 1)[1] for key in reference.files if key.startswith("param/")}
+    for name, value in params.items():
+        np.testing.assert_allclose(value, reference[f"param/{name}"], rtol=1e-6, atol=1e-7, err_msg=name)
+    # the comparison can fail: the updates moved the networks, and another minibatch gives other losses
+    assert any(not np.array_equal(before[name].numpy(), value) for name, value in params.items())
+    other, _ = replay.train_on(MoDAP.load(DATA / "modap-0.2.0-pendulum.zip", device="cpu"), replay.fixed_minibatch(model, 1))
+    assert all(other[name] != pytest.approx(losses[name], rel=1e-3) for name in ("actor_loss", "critic_loss"))
 
 
 def _trained(optimizer_kwargs: dict | None, learning_rate: float = 3e-4, **kwargs: Any) -> MoDAP:

@@ -477,6 +477,7 @@ class MoDAP(OfflineAlgorithm):
                 stats[name].append(value.detach())
             if ent_coef_loss is not None:
                 stats["ent_coef_loss"].append(ent_coef_loss)
+        self.actor.forget_last_distribution()
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for name, values in stats.items():
             if values:

@@ -113,6 +113,13 @@ class RecurrentActor(nn.Module):
         inside = actions.reshape(-1, actions.shape[-1]).clamp(-1.0 + SATURATION_MARGIN, 1.0 - SATURATION_MARGIN)
         return distribution.log_prob(inside).reshape(observations.shape[:-1])
 
+    def forget_last_distribution(self) -> None:
+        """Drop the distribution SB3's action distribution keeps from its last call: after an update it holds that
+        update's autograd graph, which keeps the graph's memory alive and makes ``copy.deepcopy`` of the model fail."""
+        for name in ("distribution", "gaussian_actions"):  # tanh-Gaussian and gSDE keep what they have
+            if hasattr(self.actor.action_dist, name):
+                setattr(self.actor.action_dist, name, None)
+
     def act(self, observations: th.Tensor, latent: th.Tensor, deterministic: bool = False) -> th.Tensor:
         return self.actor(th.cat([observations, latent], dim=-1), deterministic=deterministic)
 
