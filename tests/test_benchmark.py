@@ -32,6 +32,7 @@ from sb3_modap.benchmark.report import (
 from sb3_modap.benchmark.spec import resolved_settings
 from sb3_modap.common.data import load_offline_data
 from sb3_modap.common.dynamics import DynamicsEnsemble
+from sb3_modap.modap.policies import MlpGruPolicy
 
 # the tiny protocol, shorter: 50 gradient steps, evaluated at 0, 25 and 50
 SHORT = ["--protocol", "tiny", "--steps", "50", "--eval-freq", "25", "--eval-episodes", "1"]
@@ -330,6 +331,14 @@ def test_job_and_ensemble_names_follow_the_defaults_inside_policy_and_dynamics_k
     monkeypatch.setattr(spec, "nested_defaults", moved("dynamics_kwargs", "learning_rate", 3e-4))
     (dynamics_moved,), _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), protocol="cpu")
     assert dynamics_moved.job_id != job.job_id and dynamics_moved.ensemble != job.ensemble
+    monkeypatch.setattr(spec, "nested_defaults", today)
+    # what an argument left at None stands for is a default too: the policy's layers when net_arch is not given
+    no_layers = {"policy_kwargs": {"gru_hidden_size": 16}}
+    (unset,), _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), params=no_layers)
+    monkeypatch.setattr(MlpGruPolicy, "DEFAULTS_FOR_NONE", {"net_arch": [64, 64]})
+    (layers_moved,), _ = build_suite(["a/b/c-v0"], ["mi"], [0], str(tmp_path), params=no_layers)
+    assert layers_moved.job_id != unset.job_id
+    assert resolved_settings(layers_moved.kwargs)["policy_kwargs"]["net_arch"] == [64, 64]
 
 
 def test_protocols_keep_the_papers_algorithm_whatever_the_defaults(tmp_path):

@@ -112,7 +112,7 @@ _NAMED_ONLY_WHEN_SET = {"actor_average_tau": 0.0}
 # these, so that a change of such a default starts new jobs and ensembles while names made before stand.
 _NESTED_DEFAULTS_AT_NAMING: dict[str, dict[str, Any]] = {
     "policy_kwargs": dict(
-        net_arch=None, activation_fn="torch.nn.modules.activation.ReLU", gru_hidden_size=128, log_std_init=-3.0,
+        net_arch=[256, 256], activation_fn="torch.nn.modules.activation.ReLU", gru_hidden_size=128, log_std_init=-3.0,
         clip_mean=2.0, n_critics=2, optimizer_class="torch.optim.adam.Adam", optimizer_kwargs=None,
     ),
     "dynamics_kwargs": dict(
@@ -129,13 +129,18 @@ _REGULARIZER_NAMED_ONLY_WHEN_SET = {"action_source": "policy"}
 
 def nested_defaults(name: str) -> dict[str, Any]:
     """Today's constructor defaults of what ``policy_kwargs`` (the ``MlpGruPolicy``) or ``dynamics_kwargs`` (the
-    ``DynamicsEnsemble``) configures."""
+    ``DynamicsEnsemble``) configures; one left at ``None`` as the class resolves it (its ``DEFAULTS_FOR_NONE``)."""
     from sb3_modap.common.dynamics import DynamicsEnsemble
     from sb3_modap.modap.policies import MlpGruPolicy
 
     cls = {"policy_kwargs": MlpGruPolicy, "dynamics_kwargs": DynamicsEnsemble}[name]
     parameters = inspect.signature(cls).parameters
-    return {key: p.default for key, p in parameters.items() if p.default is not p.empty and key not in _NOT_NESTED_SETTINGS}
+    resolved = getattr(cls, "DEFAULTS_FOR_NONE", {})  # an argument left at None: named by what it stands for
+    return {
+        key: resolved.get(key, p.default) if p.default is None else p.default
+        for key, p in parameters.items()
+        if p.default is not p.empty and key not in _NOT_NESTED_SETTINGS
+    }
 
 
 def _comparable(value: Any) -> Any:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import copy
 from collections.abc import Iterator, Mapping
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
@@ -183,6 +183,9 @@ class MlpGruPolicy(BasePolicy):
         with (the algorithm updates it, :meth:`set_actor_average`; rollouts and the losses use ``actor``)
     """
 
+    # what an argument left at ``None`` stands for (the benchmark names jobs by it, so a change renames them)
+    DEFAULTS_FOR_NONE: ClassVar[dict[str, Any]] = {"net_arch": [256, 256]}
+
     actor: RecurrentActor
     actor_average: RecurrentActor | None
     critic: RecurrentCritic
@@ -218,7 +221,7 @@ class MlpGruPolicy(BasePolicy):
             normalize_images=False,
         )
         if net_arch is None:
-            net_arch = [256, 256]
+            net_arch = list(self.DEFAULTS_FOR_NONE["net_arch"])
         self.net_arch = net_arch
         actor_arch, critic_arch = (net_arch["pi"], net_arch["qf"]) if isinstance(net_arch, dict) else (net_arch, net_arch)
         self.activation_fn = activation_fn
