@@ -286,6 +286,10 @@ def test_deepcopy_of_a_trained_model_acts_and_trains_on_alone(dataset):
     original, and training it leaves the original's networks as they were."""
     model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, **TINY)
     model.learn(40)
+    assert model.policy.actor.actor.action_dist.distribution is None  # the last update's graph is not kept
+    # nor the graph of a call outside train(), made by a user with gradients on
+    model.policy.actor.action_log_prob(th.zeros(2, 3), th.zeros(2, model.policy.gru_hidden_size))
+    assert model.policy.actor.actor.action_dist.distribution is not None
     copied = copy.deepcopy(model)
     np.testing.assert_array_equal(rollout_actions(model), rollout_actions(copied))
     original = params_of(model)

@@ -88,6 +88,7 @@ def test_update_of_a_saved_zip_gives_the_losses_and_networks_of_0_2_0():
     (``make_update_reference.py``, run from 0.2.0's checkout): today's update, split into its graphs, computes the
     same numbers. (0.1.0's update drew the actor's samples in another order, so its own numbers differ.)"""
     reference = np.load(DATA / "modap-0.2.0-pendulum-update.npz")
+    assert str(reference["made_at"]).startswith("de2d72c")  # 0.2.0's code made it, not today's
     replay = _update_reference()
     arrays = {key.split("/", 1)[1]: reference[key] for key in reference.files if key.startswith("batch/")}
     model = MoDAP.load(DATA / "modap-0.2.0-pendulum.zip", device="cpu")

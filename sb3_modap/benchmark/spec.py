@@ -111,7 +111,7 @@ _NAMED_ONLY_WHEN_SET = {"actor_average_tau": 0.0}
 # classes by their dotted names: a nested setting is named when a job sets it, or when its default has moved from
 # these, so that a change of such a default starts new jobs and ensembles while names made before stand.
 _NESTED_DEFAULTS_AT_NAMING: dict[str, dict[str, Any]] = {
-    "policy_kwargs": dict(
+    "policy_kwargs": dict(  # a record that never changes: MlpGruPolicy.DEFAULTS_FOR_NONE moving from it renames jobs
         net_arch=[256, 256], activation_fn="torch.nn.modules.activation.ReLU", gru_hidden_size=128, log_std_init=-3.0,
         clip_mean=2.0, n_critics=2, optimizer_class="torch.optim.adam.Adam", optimizer_kwargs=None,
     ),

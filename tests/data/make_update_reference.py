@@ -2,19 +2,23 @@
 
 Usage: ``PYTHONPATH=. python make_update_reference.py <tests/data>/modap-<version>-pendulum``. It loads that version's
 zip, draws a minibatch of segments from a fixed seed, runs ``train(3, 16)`` on it after ``torch.manual_seed(0)`` and
-saves the minibatch, the logged losses (means over the three updates) and the policy's parameters after them in
-``<prefix>-update.npz``. ``tests/test_policy_update.py`` replays them with today's code through :func:`train_on`.
+saves the minibatch, the logged losses (means over the three updates), the policy's parameters after them and the
+commit of the checkout that ran them (``made_at``) in ``<prefix>-update.npz``. ``tests/test_policy_update.py``
+replays them with today's code through :func:`train_on`.
 """
 
+import subprocess
 import sys
 import warnings
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.logger import Logger
 
-from sb3_modap import MoDAP, __version__
+import sb3_modap
+from sb3_modap import MoDAP
 from sb3_modap.common.type_aliases import SegmentSamples
 
 BATCH_SIZE, UPDATES = 16, 3
@@ -61,8 +65,10 @@ if __name__ == "__main__":
     model = MoDAP.load(f"{prefix}.zip", device="cpu")
     arrays = fixed_minibatch(model)
     losses, params = train_on(model, arrays)
+    checkout = Path(sb3_modap.__file__).parent  # the version's own number was not raised until its release
+    made_at = subprocess.run(["git", "-C", checkout, "rev-parse", "HEAD"], check=True, capture_output=True, text=True)
     np.savez(
-        f"{prefix}-update.npz", version=__version__, **{f"batch/{name}": value for name, value in arrays.items()},
+        f"{prefix}-update.npz", made_at=made_at.stdout.strip(), **{f"batch/{name}": value for name, value in arrays.items()},
         **{f"loss/{name}": value for name, value in losses.items()}, **{f"param/{n}": v for n, v in params.items()},
     )  # fmt: skip
-    print(__version__, losses)
+    print(made_at.stdout.strip(), losses)

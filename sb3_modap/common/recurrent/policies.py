@@ -116,9 +116,14 @@ class RecurrentActor(nn.Module):
     def forget_last_distribution(self) -> None:
         """Drop the distribution SB3's action distribution keeps from its last call: after an update it holds that
         update's autograd graph, which keeps the graph's memory alive and makes ``copy.deepcopy`` of the model fail."""
-        for name in ("distribution", "gaussian_actions"):  # tanh-Gaussian and gSDE keep what they have
+        for name in ("distribution", "gaussian_actions"):  # what SB3's tanh-Gaussian keeps
             if hasattr(self.actor.action_dist, name):
                 setattr(self.actor.action_dist, name, None)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # a copy or pickle never carries the last call's graph, whoever made that call (SB3 keeps it as a cache)
+        self.forget_last_distribution()
+        return super().__getstate__()
 
     def act(self, observations: th.Tensor, latent: th.Tensor, deterministic: bool = False) -> th.Tensor:
         return self.actor(th.cat([observations, latent], dim=-1), deterministic=deterministic)
@@ -168,7 +173,8 @@ class MlpGruPolicy(BasePolicy):
     :param observation_space: observation space (flat Box)
     :param action_space: action space (Box)
     :param lr_schedule: learning rate schedule
-    :param net_arch: hidden layers of the actor and critic MLPs (a list, or a dict with ``pi`` and ``qf``)
+    :param net_arch: hidden layers of the actor and critic MLPs (a list, or a dict with ``pi`` and ``qf``); ``None``:
+        ``DEFAULTS_FOR_NONE["net_arch"]``, ``[256, 256]``
     :param activation_fn: activation of the MLPs
     :param gru_hidden_size: size of the GRU hidden state ``z``
     :param log_std_init: initial log-std of the actor
@@ -221,7 +227,7 @@ class MlpGruPolicy(BasePolicy):
             normalize_images=False,
         )
         if net_arch is None:
-            net_arch = list(self.DEFAULTS_FOR_NONE["net_arch"])
+            net_arch = copy.deepcopy(self.DEFAULTS_FOR_NONE["net_arch"])
         self.net_arch = net_arch
         actor_arch, critic_arch = (net_arch["pi"], net_arch["qf"]) if isinstance(net_arch, dict) else (net_arch, net_arch)
         self.activation_fn = activation_fn
