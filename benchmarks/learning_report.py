@@ -4,7 +4,8 @@ Reads the job JSONs (``<results>/jobs/*.json`` of a suite folder, or a folder of
 ``benchmarks/results/learning/d4rl-real-ratio/``) and writes a markdown report: per dataset, sweep point and method,
 the step at which each seed first reached the data's normalised return, whether its last 3 evaluations all stayed at
 80% of it or above, and their mean over the seeds; MoDAP against MAPLE-mode by that mean; the evaluation episodes
-that fell below half the data's level once a seed had reached it; each seed's curve every
+that fell below half the data's level once a seed had reached it; with ``--late-from``, each seed's mean and median
+episode from that step on; each seed's curve every
 ``--every`` steps. Only finished jobs count (a job still running toward a longer ``--steps`` is left out;
 ``--min-steps`` keeps the jobs trained at least that far, so that seeds of different lengths are not averaged)::
 
@@ -27,6 +28,7 @@ from sb3_modap.benchmark.report import (
     data_level_table,
     dataset_scores,
     episodes_below_level,
+    late_scores,
     with_trained_actor_results,
 )
 from sb3_modap.benchmark.spec import method_label
@@ -69,7 +71,28 @@ def fall_table(results: list[dict], data_scores: dict[str, float]) -> list[str]:
     return lines
 
 
-def report(results: list[dict], data_scores: dict[str, float], every: int) -> str:
+def late_table(results: list[dict], from_step: int) -> list[str]:
+    rows = late_scores(results, from_step)
+    if not rows:
+        return []
+    lines = [
+        "",
+        f"Each seed from {from_step:,} updates on: the mean of its evaluations and the median of their episodes (a gap in "
+        "the medians is a gap in the typical episode, not a few failed ones):",
+        "",
+        "| dataset | sweep point | method | seed | evaluations | mean | median episode |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for row in rows:
+        median = "" if row["median_episode"] is None else f"{row['median_episode']:.1f}"
+        lines.append(
+            f"| `{row['dataset']}` | {row['point']} | {method_label(row['method'])} | {row['seed']} | {row['evaluations']} "
+            f"| {row['mean']:.1f} | {median} |"
+        )
+    return lines
+
+
+def report(results: list[dict], data_scores: dict[str, float], every: int, late_from: int | None = None) -> str:
     rows = data_level_rows(results, data_scores)
     lines = data_level_table(results, data_scores)[1:]  # the table.md block, without its leading blank line
     by_dataset: dict[str, dict[str, float]] = defaultdict(dict)
@@ -85,6 +108,8 @@ def report(results: list[dict], data_scores: dict[str, float], every: int) -> st
             + ").",
         ]
     lines += fall_table(results, data_scores)
+    if late_from is not None:
+        lines += late_table(results, late_from)
     lines += ["", f"Each seed's normalised score every {every:,} updates:", ""]
     for dataset in sorted({r["dataset"] for r in results}):
         group = sorted((r for r in results if r["dataset"] == dataset), key=lambda r: (r["method"], r.get("seed", 0)))
@@ -106,6 +131,7 @@ def main() -> None:
     parser.add_argument("--data-level", nargs="*", default=[], metavar="ID=SCORE", help="the data's level of a dataset")
     parser.add_argument("--min-steps", type=int, default=0, help="only the jobs trained this far (a curve's length)")
     parser.add_argument("--every", type=int, default=5000, help="curve columns every this many updates")
+    parser.add_argument("--late-from", type=int, help="also each seed's mean and median episode from this step on")
     parser.add_argument("--output", help="also write the report here")
     args = parser.parse_args()
     results = load_results(args.folders, args.point, args.min_steps)
@@ -117,7 +143,7 @@ def main() -> None:
         if not dataset_id:
             raise SystemExit(f"--data-level takes ID=SCORE, got {item!r}")
         scores[dataset_id] = float(score)
-    text = report(results, scores, args.every)
+    text = report(results, scores, args.every, args.late_from)
     print(text)
     if args.output:
         with atomic_path(args.output, "the learning report") as tmp:

@@ -27,6 +27,7 @@ from sb3_modap.benchmark.report import (
     dataset_scores,
     episodes_below_level,
     folder_results,
+    late_scores,
     with_trained_actor_results,
 )
 from sb3_modap.benchmark.spec import resolved_settings
@@ -174,7 +175,7 @@ def test_averaged_actor_jobs_evaluate_the_trained_actor_beside_it(dataset, tmp_p
     assert [r["method"] for r in with_trained_actor_results(listed)] == ["none", "none:trained-actor"]  # once
 
 
-def test_episodes_below_the_data_level_counted_from_when_a_seed_reached_it():
+def test_episodes_below_the_data_level_from_when_a_seed_reached_it_and_the_late_median_episode():
     """Each episode is scored with its job's own normalisation (from its curve), counted from the seed's first
     evaluation at the data's level on, per sweep point; a trained-actor row (no per-episode returns) counts nothing."""
 
@@ -205,6 +206,13 @@ def test_episodes_below_the_data_level_counted_from_when_a_seed_reached_it():
     assert episodes_below_level(results, {"d": 200.0}) == []  # no seed at the level
     trained_actors = with_trained_actor_results(results)[3:]
     assert len(trained_actors) == 3 and episodes_below_level(trained_actors, {"d": 40.0}) == []
+    # from step 10 on: seed 0's episodes 100, 0, 100, 100 (median 100, mean of evaluations 75); seed 1 the same in
+    # other units; seed 2's 10, 0, 20, 0 (median 5)
+    late = {row["seed"]: row for row in late_scores(results, 10)}
+    assert [(late[s]["median_episode"], late[s]["mean"], late[s]["evaluations"]) for s in (0, 1, 2)] == [
+        (100.0, 75.0, 2), (100.0, 75.0, 2), (5.0, 7.5, 2)]  # fmt: skip
+    assert late_scores(results, 30) == []
+    assert {row["median_episode"] for row in late_scores(trained_actors, 10)} == {None}
 
 
 def test_failure_isolation_and_shared_ensemble(dataset, tmp_path, monkeypatch, capsys):

@@ -188,6 +188,35 @@ def episodes_below_level(
     return rows
 
 
+def late_scores(results: list[dict[str, Any]], from_step: int) -> list[dict[str, Any]]:
+    """
+    Per job: its evaluations from ``from_step`` on, as the mean of their normalised scores and as the median of their
+    episodes' normalised returns. Two methods whose means differ by a few failed episodes have the same median; a
+    gap in the medians is a gap in the typical episode.
+
+    :param results: the job results (those without per-episode returns, the trained-actor rows, get no median)
+    :param from_step: the first evaluation step counted
+    :return: one dict per job with evaluations there: ``dataset``, ``point``, ``method``, ``seed``, ``mean``,
+        ``median_episode`` (``None`` without per-episode returns), ``evaluations``
+    """
+    rows = []
+    for (dataset, point, method), group in _groups(results).items():
+        for result in sorted(group, key=lambda r: r.get("seed", 0)):
+            curve = sorted(result["curve"], key=lambda p: p["step"])
+            late = [p for p in curve if p["step"] >= from_step and p.get("normalized_score") is not None]
+            if not late:
+                continue
+            normalisation = _episode_normalisation(curve)
+            median = None
+            if normalisation is not None and all("returns" in p for p in late):
+                scale, offset = normalisation
+                median = float(np.median([scale * value + offset for p in late for value in p["returns"]]))
+            mean = float(np.mean([p["normalized_score"] for p in late]))
+            rows.append(dict(dataset=dataset, point=point, method=method, seed=result.get("seed"), mean=mean,
+                             median_episode=median, evaluations=len(late)))  # fmt: skip
+    return rows
+
+
 def data_level_table(results: list[dict[str, Any]], data_scores: dict[str, float]) -> list[str]:
     """The markdown of :func:`data_level_rows` (none without a data level), as in ``table.md``."""
     rows = data_level_rows(results, data_scores)
