@@ -95,16 +95,20 @@ def late_table(results: list[dict], from_step: int) -> list[str]:
 def report(results: list[dict], data_scores: dict[str, float], every: int, late_from: int | None = None) -> str:
     rows = data_level_rows(results, data_scores)
     lines = data_level_table(results, data_scores)[1:]  # the table.md block, without its leading blank line
-    by_dataset: dict[str, dict[str, float]] = defaultdict(dict)
+    by_dataset: dict[tuple[str, str], dict[str, float]] = defaultdict(dict)  # MoDAP against MAPLE-mode at one point
     for row in rows:
-        by_dataset[row["dataset"]][row["method"]] = row["last_mean"]
-    pairs = {dataset: means for dataset, means in by_dataset.items() if {"mi", "maple"} <= set(means)}
+        by_dataset[(row["dataset"], row["point"])][row["method"]] = row["last_mean"]
+    pairs = {key: means for key, means in by_dataset.items() if {"mi", "maple"} <= set(means)}
     if pairs:
         ahead = sum(means["mi"] >= means["maple"] for means in pairs.values())
+        several_points = len({point for _, point in pairs}) > 1
         lines += [
             "",
             f"MoDAP against MAPLE-mode by the last-3 mean: ahead or level on {ahead} of {len(pairs)} datasets ("
-            + "; ".join(f"`{d}` {m['mi']:.1f} against {m['maple']:.1f}" for d, m in pairs.items())
+            + "; ".join(
+                f"`{dataset}`{f' ({point})' if several_points else ''} {m['mi']:.1f} against {m['maple']:.1f}"
+                for (dataset, point), m in pairs.items()
+            )
             + ").",
         ]
     lines += fall_table(results, data_scores)

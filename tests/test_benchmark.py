@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import inspect
 import json
 import os
@@ -34,6 +35,8 @@ from sb3_modap.benchmark.spec import resolved_settings
 from sb3_modap.common.data import load_offline_data
 from sb3_modap.common.dynamics import DynamicsEnsemble
 from sb3_modap.modap.policies import MlpGruPolicy
+
+ROOT = Path(__file__).resolve().parents[1]
 
 # the tiny protocol, shorter: 50 gradient steps, evaluated at 0, 25 and 50
 SHORT = ["--protocol", "tiny", "--steps", "50", "--eval-freq", "25", "--eval-episodes", "1"]
@@ -521,3 +524,27 @@ def test_sweep_report_mixed_sweeps(tmp_path, monkeypatch):
         ([0, 1], [32.0, 64.0]),  # mi's lists, by their text
     ]
     assert tick_labels == [["None", "50"], ["[32]", "[64]"]]
+
+
+def test_learning_report_compares_the_methods_at_one_sweep_point():
+    """MoDAP at two sweep points against MAPLE-mode at one: each point is its own comparison, neither overwrites the
+    other (the report once kept whichever point came last)."""
+    spec = importlib.util.spec_from_file_location("learning_report", ROOT / "benchmarks" / "learning_report.py")
+    assert spec is not None and spec.loader is not None
+    learning_report = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(learning_report)
+
+    def job(method: str, point: dict, scores: list[float]) -> dict:
+        curve = [dict(step=10 * i, mean_return=s, normalized_score=s) for i, s in enumerate(scores)]
+        return dict(job_id=f"{method}{point}", dataset="d", method=method, seed=0, point=point, status="done", curve=curve,
+                    final_score=scores[-1])  # fmt: skip
+
+    results = [
+        job("maple", {"x": 1}, [0, 50, 50, 50]),
+        job("mi", {"x": 1}, [0, 40, 40, 40]),
+        job("mi", {"x": 2}, [0, 60, 60, 60]),
+    ]
+    text = learning_report.report(results, {"d": 45.0}, every=10)
+    assert "ahead or level on 0 of 1 datasets (`d` 40.0 against 50.0)" in text
+    text = learning_report.report([*results, job("maple", {"x": 2}, [0, 55, 55, 55])], {"d": 45.0}, every=10)
+    assert "ahead or level on 1 of 2 datasets (`d` (x=1) 40.0 against 50.0; `d` (x=2) 60.0 against 55.0)" in text
