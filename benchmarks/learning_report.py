@@ -95,10 +95,10 @@ def late_table(results: list[dict], from_step: int) -> list[str]:
 def report(results: list[dict], data_scores: dict[str, float], every: int, late_from: int | None = None) -> str:
     rows = data_level_rows(results, data_scores)
     lines = data_level_table(results, data_scores)[1:]  # the table.md block, without its leading blank line
-    by_dataset: dict[tuple[str, str], dict[str, float]] = defaultdict(dict)  # MoDAP against MAPLE-mode at one point
+    last_means: dict[tuple[str, str], dict[str, float]] = defaultdict(dict)  # by (dataset, point): one comparison each
     for row in rows:
-        by_dataset[(row["dataset"], row["point"])][row["method"]] = row["last_mean"]
-    pairs = {key: means for key, means in by_dataset.items() if {"mi", "maple"} <= set(means)}
+        last_means[(row["dataset"], row["point"])][row["method"]] = row["last_mean"]
+    pairs = {key: means for key, means in last_means.items() if {"mi", "maple"} <= set(means)}
     if pairs:
         ahead = sum(means["mi"] >= means["maple"] for means in pairs.values())
         several_points = len({point for _, point in pairs}) > 1

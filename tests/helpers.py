@@ -1,5 +1,9 @@
 """Small policies, ensembles and data shared by the dynamics, rollout, buffer and diversity tests."""
 
+import importlib.util
+from pathlib import Path
+from types import ModuleType
+
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -85,3 +89,12 @@ def offline_data(obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next
         episode_starts=np.array([0]),
         episode_lengths=np.array([n]),
     )
+
+
+def load_script(path: Path) -> ModuleType:
+    """A script that is not part of the package (a benchmark, a data maker), imported from its file."""
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

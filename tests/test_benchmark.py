@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import inspect
 import json
 import os
@@ -19,6 +18,7 @@ import pytest
 from matplotlib.axes import Axes
 from test_modap import make_pendulum_dataset
 
+from helpers import load_script
 from sb3_modap import MoDAP
 from sb3_modap.benchmark import build_suite, parse_sweep, run_suite, write_reports
 from sb3_modap.benchmark.__main__ import main
@@ -529,10 +529,7 @@ def test_sweep_report_mixed_sweeps(tmp_path, monkeypatch):
 def test_learning_report_compares_the_methods_at_one_sweep_point():
     """MoDAP at two sweep points against MAPLE-mode at one: each point is its own comparison, neither overwrites the
     other (the report once kept whichever point came last)."""
-    spec = importlib.util.spec_from_file_location("learning_report", ROOT / "benchmarks" / "learning_report.py")
-    assert spec is not None and spec.loader is not None
-    learning_report = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(learning_report)
+    learning_report = load_script(ROOT / "benchmarks" / "learning_report.py")
 
     def job(method: str, point: dict, scores: list[float]) -> dict:
         curve = [dict(step=10 * i, mean_return=s, normalized_score=s) for i, s in enumerate(scores)]

@@ -1,6 +1,5 @@
 """The SAC update's implementation choices keep its numbers, and zips saved by earlier versions act as they did."""
 
-import importlib.util
 import io
 import zipfile
 from pathlib import Path
@@ -10,6 +9,7 @@ import numpy as np
 import pytest
 import torch as th
 
+from helpers import load_script
 from sb3_modap import MoDAP
 
 DATA = Path(__file__).resolve().parent / "data"
@@ -75,21 +75,13 @@ def test_saved_zip_trains_on_with_its_adam_state_and_step(version):
         assert all(stepped[key]["step"].item() == state["step"].item() + 1 for key, state in saved.items())
 
 
-def _update_reference() -> Any:
-    spec = importlib.util.spec_from_file_location("make_update_reference", DATA / "make_update_reference.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_update_of_a_saved_zip_gives_the_losses_and_networks_of_0_2_0():
     """Three updates of the 0.2.0 zip on a fixed minibatch give the losses and parameters that 0.2.0's code gave
     (``make_update_reference.py``, run from 0.2.0's checkout): today's update, split into its graphs, computes the
     same numbers. (0.1.0's update drew the actor's samples in another order, so its own numbers differ.)"""
     reference = np.load(DATA / "modap-0.2.0-pendulum-update.npz")
     assert str(reference["made_at"]).startswith("de2d72c")  # 0.2.0's code made it, not today's
-    replay = _update_reference()
+    replay = load_script(DATA / "make_update_reference.py")
     arrays = {key.split("/", 1)[1]: reference[key] for key in reference.files if key.startswith("batch/")}
     model = MoDAP.load(DATA / "modap-0.2.0-pendulum.zip", device="cpu")
     before = {name: value.detach().clone() for name, value in model.policy.state_dict().items()}

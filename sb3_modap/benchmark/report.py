@@ -155,6 +155,16 @@ def _episode_normalisation(curve: list[dict[str, Any]]) -> tuple[float, float] |
     return scale, low_score - scale * low_return
 
 
+def _episode_scores(curve: list[dict[str, Any]], points: list[dict[str, Any]]) -> list[float] | None:
+    """The normalised return of every episode of ``points`` (evaluations of ``curve``), by the job's own
+    normalisation; ``None`` where it has none or a point has no per-episode returns."""
+    normalisation = _episode_normalisation(curve)
+    if normalisation is None or not all("returns" in p for p in points):
+        return None
+    scale, offset = normalisation
+    return [scale * value + offset for p in points for value in p["returns"]]
+
+
 def episodes_below_level(
     results: list[dict[str, Any]], data_scores: dict[str, float], fraction: float = 0.5
 ) -> list[dict[str, Any]]:
@@ -174,15 +184,13 @@ def episodes_below_level(
         below = episodes = 0
         for result in group:
             curve = sorted(result["curve"], key=lambda p: p["step"])
-            normalisation = _episode_normalisation(curve)
-            if level is None or normalisation is None or not all("returns" in p for p in curve):
+            if level is None:
                 continue
             reached = [p["step"] for p in curve if p.get("normalized_score") is not None and p["normalized_score"] >= level]
-            scale, offset = normalisation
-            for p in curve:
-                if reached and p["step"] >= reached[0]:
-                    below += sum(scale * value + offset < fraction * level for value in p["returns"])
-                    episodes += len(p["returns"])
+            scores = _episode_scores(curve, [p for p in curve if reached and p["step"] >= reached[0]])
+            if scores:
+                below += sum(score < fraction * level for score in scores)
+                episodes += len(scores)
         if episodes:
             rows.append(dict(dataset=dataset, point=point, method=method, below=below, episodes=episodes))
     return rows
@@ -206,11 +214,8 @@ def late_scores(results: list[dict[str, Any]], from_step: int) -> list[dict[str,
             late = [p for p in curve if p["step"] >= from_step and p.get("normalized_score") is not None]
             if not late:
                 continue
-            normalisation = _episode_normalisation(curve)
-            median = None
-            if normalisation is not None and all("returns" in p for p in late):
-                scale, offset = normalisation
-                median = float(np.median([scale * value + offset for p in late for value in p["returns"]]))
+            scores = _episode_scores(curve, late)
+            median = None if scores is None else float(np.median(scores))
             mean = float(np.mean([p["normalized_score"] for p in late]))
             rows.append(dict(dataset=dataset, point=point, method=method, seed=result.get("seed"), mean=mean,
                              median_episode=median, evaluations=len(late)))  # fmt: skip
