@@ -95,6 +95,13 @@ def late_table(results: list[dict], from_step: int) -> list[str]:
 def report(results: list[dict], data_scores: dict[str, float], every: int, late_from: int | None = None) -> str:
     rows = data_level_rows(results, data_scores)
     lines = data_level_table(results, data_scores)[1:]  # the table.md block, without its leading blank line
+    unlevelled = sorted({r["dataset"] for r in results} - set(data_scores))
+    if unlevelled:
+        lines += [
+            "",
+            f"No data level for {', '.join(f'`{d}`' for d in unlevelled)} (not on this machine, or without reference"
+            " scores): its jobs are only in the curves below; `--data-level ID=SCORE` gives it.",
+        ]
     last_means: dict[tuple[str, str], dict[str, float]] = defaultdict(dict)  # by (dataset, point): one comparison each
     for row in rows:
         last_means[(row["dataset"], row["point"])][row["method"]] = row["last_mean"]

@@ -545,3 +545,14 @@ def test_learning_report_compares_the_methods_at_one_sweep_point():
     assert "ahead or level on 0 of 1 datasets (`d` 40.0 against 50.0)" in text
     text = learning_report.report([*results, job("maple", {"x": 2}, [0, 55, 55, 55])], {"d": 45.0}, every=10)
     assert "ahead or level on 1 of 2 datasets (`d` (x=1) 40.0 against 50.0; `d` (x=2) 60.0 against 55.0)" in text
+
+
+def test_learning_report_names_the_datasets_it_has_no_level_for():
+    learning_report = load_script(ROOT / "benchmarks" / "learning_report.py")
+    curve = [dict(step=10 * i, mean_return=s, normalized_score=s) for i, s in enumerate([0, 50, 50, 50])]
+    job = dict(method="maple", seed=0, point={}, status="done", curve=curve, final_score=50)
+    results = [dict(job, job_id=f"maple-{dataset}", dataset=dataset) for dataset in ("d", "e")]
+    text = learning_report.report(results, {"d": 45.0}, every=10)
+    assert "No data level for `e`" in text
+    assert "`d`" in text.split("No data level")[0]  # the levelled dataset is still in the level table
+    assert "No data level" not in learning_report.report(results, {"d": 45.0, "e": 45.0}, every=10)
