@@ -100,7 +100,7 @@ def report(results: list[dict], data_scores: dict[str, float], every: int, late_
         lines += [
             "",
             f"No data level for {', '.join(f'`{d}`' for d in unlevelled)} (not on this machine, or without reference"
-            " scores): its jobs are only in the curves below; `--data-level ID=SCORE` gives it.",
+            " scores): those jobs are only in the curves below; `--data-level ID=SCORE` gives a level.",
         ]
     last_means: dict[tuple[str, str], dict[str, float]] = defaultdict(dict)  # by (dataset, point): one comparison each
     for row in rows:
