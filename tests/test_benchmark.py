@@ -526,32 +526,31 @@ def test_sweep_report_mixed_sweeps(tmp_path, monkeypatch):
     assert tick_labels == [["None", "50"], ["[32]", "[64]"]]
 
 
+def learning_job(method: str, point: dict, scores: list[float], dataset: str = "d") -> dict:
+    """A finished suite job's result, evaluated every 10 updates (what ``learning_report`` reads)."""
+    curve = [dict(step=10 * i, mean_return=s, normalized_score=s) for i, s in enumerate(scores)]
+    return dict(job_id=f"{dataset}-{method}{point}", dataset=dataset, method=method, seed=0, point=point, status="done",
+                curve=curve, final_score=scores[-1])  # fmt: skip
+
+
 def test_learning_report_compares_the_methods_at_one_sweep_point():
     """MoDAP at two sweep points against MAPLE-mode at one: each point is its own comparison, neither overwrites the
     other (the report once kept whichever point came last)."""
     learning_report = load_script(ROOT / "benchmarks" / "learning_report.py")
-
-    def job(method: str, point: dict, scores: list[float]) -> dict:
-        curve = [dict(step=10 * i, mean_return=s, normalized_score=s) for i, s in enumerate(scores)]
-        return dict(job_id=f"{method}{point}", dataset="d", method=method, seed=0, point=point, status="done", curve=curve,
-                    final_score=scores[-1])  # fmt: skip
-
     results = [
-        job("maple", {"x": 1}, [0, 50, 50, 50]),
-        job("mi", {"x": 1}, [0, 40, 40, 40]),
-        job("mi", {"x": 2}, [0, 60, 60, 60]),
+        learning_job("maple", {"x": 1}, [0, 50, 50, 50]),
+        learning_job("mi", {"x": 1}, [0, 40, 40, 40]),
+        learning_job("mi", {"x": 2}, [0, 60, 60, 60]),
     ]
     text = learning_report.report(results, {"d": 45.0}, every=10)
     assert "ahead or level on 0 of 1 datasets (`d` 40.0 against 50.0)" in text
-    text = learning_report.report([*results, job("maple", {"x": 2}, [0, 55, 55, 55])], {"d": 45.0}, every=10)
+    text = learning_report.report([*results, learning_job("maple", {"x": 2}, [0, 55, 55, 55])], {"d": 45.0}, every=10)
     assert "ahead or level on 1 of 2 datasets (`d` (x=1) 40.0 against 50.0; `d` (x=2) 60.0 against 55.0)" in text
 
 
 def test_learning_report_names_the_datasets_it_has_no_level_for():
     learning_report = load_script(ROOT / "benchmarks" / "learning_report.py")
-    curve = [dict(step=10 * i, mean_return=s, normalized_score=s) for i, s in enumerate([0, 50, 50, 50])]
-    job = dict(method="maple", seed=0, point={}, status="done", curve=curve, final_score=50)
-    results = [dict(job, job_id=f"maple-{dataset}", dataset=dataset) for dataset in ("d", "e")]
+    results = [learning_job("maple", {}, [0, 50, 50, 50], dataset) for dataset in ("d", "e")]
     text = learning_report.report(results, {"d": 45.0}, every=10)
     assert "No data level for `e`" in text
     assert "`d`" in text.split("No data level")[0]  # the levelled dataset is still in the level table
