@@ -13,6 +13,8 @@ episode from that step on; each seed's curve every
         --output benchmarks/results/learning/d4rl-real-ratio/REPORT.md
 
 The data's levels come from the datasets on this machine (``dataset_scores``), or from ``--data-level id=score``.
+``--into docs/results.md BLOCK`` regenerates the report where ``docs/results.md`` keeps it, between the lines
+``<!-- BLOCK -->`` and ``<!-- /BLOCK -->``.
 """
 
 from __future__ import annotations
@@ -135,6 +137,23 @@ def report(results: list[dict], data_scores: dict[str, float], every: int, late_
     return "\n".join(lines)
 
 
+def replace_block(document: str, block: str, text: str) -> str:
+    """``document`` with what lies between its lines ``<!-- block -->`` and ``<!-- /block -->`` replaced by ``text``.
+
+    :raises ValueError: when the two marker lines are not there exactly once each, in that order.
+    """
+    start, end = f"<!-- {block} -->", f"<!-- /{block} -->"
+    lines = document.split("\n")
+    starts = [i for i, line in enumerate(lines) if line.strip() == start]
+    ends = [i for i, line in enumerate(lines) if line.strip() == end]
+    if len(starts) != 1 or len(ends) != 1 or starts[0] > ends[0]:
+        raise ValueError(
+            f"The document needs the line {start!r} once and, after it, the line {end!r} once"
+            f" (found {len(starts)} and {len(ends)}): add them around the report's place."
+        )
+    return "\n".join([*lines[: starts[0] + 1], text.rstrip("\n"), *lines[ends[0] :]])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("folders", nargs="+", help="suite results folders or folders of job JSONs")
@@ -144,6 +163,10 @@ def main() -> None:
     parser.add_argument("--every", type=int, default=5000, help="curve columns every this many updates")
     parser.add_argument("--late-from", type=int, help="also each seed's mean and median episode from this step on")
     parser.add_argument("--output", help="also write the report here")
+    parser.add_argument(
+        "--into", nargs=2, metavar=("FILE", "BLOCK"),
+        help="also put the report between the lines <!-- BLOCK --> and <!-- /BLOCK --> of FILE (e.g. docs/results.md)",
+    )  # fmt: skip
     args = parser.parse_args()
     results = load_results(args.folders, args.point, args.min_steps)
     if not results:
@@ -159,6 +182,16 @@ def main() -> None:
     if args.output:
         with atomic_path(args.output, "the learning report") as tmp:
             tmp.write_text(text + "\n")
+    if args.into:
+        document, block = args.into
+        with open(document, encoding="utf-8") as file:
+            original = file.read()
+        try:
+            updated = replace_block(original, block, text)
+        except ValueError as error:
+            raise SystemExit(f"{document}: {error}") from None
+        with atomic_path(document, "the document") as tmp:
+            tmp.write_text(updated, encoding="utf-8")
 
 
 if __name__ == "__main__":

@@ -555,3 +555,14 @@ def test_learning_report_names_the_datasets_it_has_no_level_for():
     assert "No data level for `e`" in text
     assert "`d`" in text.split("No data level")[0]  # the levelled dataset is still in the level table
     assert "No data level" not in learning_report.report(results, {"d": 45.0, "e": 45.0}, every=10)
+
+
+def test_learning_report_regenerates_its_block_of_a_document_and_keeps_the_rest():
+    learning_report = load_script(ROOT / "benchmarks" / "learning_report.py")
+    document = "# Results\nbefore\n<!-- hopper -->\nold report\nold table\n<!-- /hopper -->\nafter\n"
+    updated = learning_report.replace_block(document, "hopper", "new report\n")
+    assert updated == "# Results\nbefore\n<!-- hopper -->\nnew report\n<!-- /hopper -->\nafter\n"
+    assert learning_report.replace_block(updated, "hopper", "new report") == updated
+    for broken in (document.replace("<!-- /hopper -->", ""), document + "<!-- hopper -->\n"):
+        with pytest.raises(ValueError, match="<!-- hopper -->"):
+            learning_report.replace_block(broken, "hopper", "new report")
