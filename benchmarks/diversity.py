@@ -16,7 +16,8 @@ policy for ``--steps`` gradient steps; then the models are measured through the 
   the training data's variance of that dimension, averaged over dimensions (a method-independent denominator), in
   support and on the ``--off-datasets``.
 
-``--fidelity-coefs 0 1`` runs ``mi`` once per ``fidelity_coef`` (the trust region's weight), to show the frontier.
+``--fidelity-coefs 0 1`` runs ``mi`` (and ``disagreement``) once per ``fidelity_coef`` (the trust region's weight),
+to show the frontier.
 
 Datasets are made locally with the recipe (see ``benchmarks/datasets.md``), e.g.::
 
@@ -46,7 +47,7 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 
-from sb3_modap import MoDAP, MutualInformationRegularizer
+from sb3_modap import MoDAP, MutualInformationRegularizer, OffSupportDisagreementRegularizer
 from sb3_modap.common.data import load_offline_data
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -62,7 +63,17 @@ METHODS = {
         action_source=args.action_source,
         first_scored_step=args.first_scored_step,
     ),
+    # not the paper's: the elites pushed apart off the data's actions, up to a multiple of their pre-trained disagreement
+    "disagreement": lambda args: OffSupportDisagreementRegularizer(
+        variance_ratio=args.variance_ratio, rollout_length=args.mi_rollout_length, state_noise=args.state_noise
+    ),
 }
+# the methods run once per --fidelity-coefs value (they move the elites, so the trust region applies)
+TRUST_REGION_METHODS = ("mi", "disagreement")
+
+
+def run_label(method: str, fidelity_coef: float | None) -> str:
+    return method if fidelity_coef is None else f"{method} (fidelity {fidelity_coef:g})"
 
 
 def parse_args() -> argparse.Namespace:
@@ -74,7 +85,15 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--steps", type=int, default=3000, help="policy gradient steps per method")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--diversity-coef", type=float, default=1.5)
-    parser.add_argument("--fidelity-coefs", type=float, nargs="+", default=[1.0], help="MoDAP's fidelity_coef of each mi run")
+    parser.add_argument(
+        "--fidelity-coefs", type=float, nargs="+", default=[1.0], help="MoDAP's fidelity_coef of each mi / disagreement run"
+    )
+    parser.add_argument(
+        "--variance-ratio", type=float, default=4.0, help="the disagreement method's target, a multiple of the pre-trained"
+    )
+    parser.add_argument(
+        "--state-noise", type=float, default=0.0, help="the disagreement method's start-state noise (x the data's std)"
+    )
     parser.add_argument("--temperature", type=float, default=None, help="of the mi method's scoring (its own default)")
     parser.add_argument("--real-ratio", type=float, default=0.05, help="MoDAP's real_ratio (the recorded tables: 0.05)")
     parser.add_argument("--actor-bc-coef", type=float, default=0.0, help="MoDAP's actor_bc_coef (the tables: 0)")
@@ -216,11 +235,11 @@ def main() -> None:
         pretrain.dynamics.save(str(ensemble_path))
     rows = []
     reference: dict[str, np.ndarray] = {}
-    runs = [(method, None) for method in args.methods if method != "mi"]
-    runs += [("mi", coef) for coef in args.fidelity_coefs] if "mi" in args.methods else []
+    runs = [(method, None) for method in args.methods if method not in TRUST_REGION_METHODS]
+    runs += [(method, coef) for method in TRUST_REGION_METHODS if method in args.methods for coef in args.fidelity_coefs]
     data_var = load_offline_data(args.dataset).observations.var(axis=0)
     for method, fidelity_coef in runs:
-        label = method if fidelity_coef is None else f"mi (fidelity {fidelity_coef:g})"
+        label = run_label(method, fidelity_coef)
         model = MoDAP(
             "MlpGruPolicy", env, dataset=args.dataset, diversity_regularizer=METHODS[method](args),
             dynamics=str(ensemble_path), seed=args.seed, **settings,
@@ -240,7 +259,7 @@ def main() -> None:
         visits = policy_visits(model, env, args.policy_episodes, seed=10_000 + args.seed)
         # each method's own policy goes elsewhere: the first method's visits are one state set common to all rows
         reference.setdefault("visits", visits)  # type: ignore[arg-type]
-        first_label = runs[0][0] if runs[0][1] is None else f"mi (fidelity {runs[0][1]:g})"
+        first_label = run_label(*runs[0])
         measured = {"policy visits": visits, f"{first_label}-policy visits": reference["visits"], **off}
         elite_ratio = per_elite_mse(model, *support) / np.maximum(reference["elite_mse"], 1e-12)
         std_disagreement = [standardized_disagreement(model, *points[:2], data_var) for points in [support, *off.values()]]
@@ -265,6 +284,7 @@ def main() -> None:
             },
             "disagreement[in support]": float((elite_variance(model, *support[:2]) / reference["mse"]).mean()),
             "posterior_accuracy": model.dynamics_stats.get("posterior_accuracy"),
+            "off_support_variance_ratio": model.dynamics_stats.get("off_support_variance_ratio"),
             "grad_norm_ratio": model.dynamics_stats.get("grad_norm_ratio"),
             "policy_return": None,
             "wall_s": wall,

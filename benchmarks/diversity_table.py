@@ -15,15 +15,21 @@ import json
 import os
 
 
-def setting(args: dict) -> str:
-    """The MI settings a result file ran with, beyond the defaults."""
+def setting(args: dict, method: str) -> str:
+    """The regulariser settings a result file's row ran with, beyond the defaults."""
+    if method.startswith("disagreement"):
+        parts = [f"off-support disagreement, ratio {args.get('variance_ratio', 4.0):g}"]
+        if args.get("state_noise"):
+            parts.append(f"state noise {args['state_noise']:g}")
+        return ", ".join(parts)
     parts = [f"scoring {args.get('scoring', 'epistemic')}"]
     own = 0.1 if args.get("scoring") == "whitened" else 1.0  # the scoring's own default (MutualInformationRegularizer)
     temperature = own if args.get("temperature") is None else args["temperature"]
     if temperature != 1.0:
         parts.append(f"T {temperature:g}")
-    if args.get("mi_actions", "policy") != "policy":
-        parts.append(f"{args['mi_actions']} actions")
+    actions = args.get("action_source", args.get("mi_actions", "policy"))  # mi_actions: the name on an earlier branch
+    if actions != "policy":
+        parts.append(f"{actions} actions")
     if args.get("diversity_starts", "data") != "data":
         parts.append(f"{args['diversity_starts']} starts")
     return ", ".join(parts)
@@ -31,8 +37,8 @@ def setting(args: dict) -> str:
 
 def rows(paths: list[str]) -> list[str]:
     lines = [
-        "| env | seed | MI setting | fidelity_coef | worst fidelity ratio (dim) | random-policy data | medium-replay data "
-        "| in support | both targets |",
+        "| env | seed | regulariser setting | fidelity_coef | worst fidelity ratio (dim) | random-policy data "
+        "| medium-replay data | in support | both targets |",
         "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
     for path in paths:
@@ -41,7 +47,7 @@ def rows(paths: list[str]) -> list[str]:
         args = result["args"]
         coefs = iter(args.get("fidelity_coefs") or [1.0])
         for row in result["rows"]:
-            if not row["method"].startswith("mi"):
+            if not row["method"].startswith(("mi", "disagreement")):
                 continue
             label = row["method"]
             coef = label.split("fidelity ")[1].rstrip(")") if "fidelity " in label else f"{next(coefs):g}"
@@ -50,7 +56,7 @@ def rows(paths: list[str]) -> list[str]:
             replay = next((v for k, v in off.items() if "replay" in k), float("nan"))
             met = row["fidelity_worst_ratio"] <= 1.25 and min(off.values(), default=0.0) >= 2.0
             lines.append(
-                f"| {args['env']} | {args['seed']} | {setting(args)} | {coef} | {row['fidelity_worst_ratio']:.2f} "
+                f"| {args['env']} | {args['seed']} | {setting(args, label)} | {coef} | {row['fidelity_worst_ratio']:.2f} "
                 f"({row['fidelity_worst_dim']}) | {random:.2f} | {replay:.2f} | "
                 f"{row['std_disagreement_ratio[in support]']:.2f} | {'yes' if met else 'no'} |"
             )

@@ -58,7 +58,9 @@ def main() -> None:
     parser.add_argument("--coefs", type=float, nargs="+", default=[0.0, 0.3, 1.0, 3.0, 10.0, 30.0])
     parser.add_argument("--lambdas", type=float, nargs="+", default=[1.5])
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--regularizer", default="mi", choices=["mi", "mi_whitened"], help="MoDAP's diversity_regularizer")
+    parser.add_argument(
+        "--regularizer", default="mi", choices=["mi", "mi_whitened", "disagreement"], help="MoDAP's diversity_regularizer"
+    )
     args = parser.parse_args()
     th.set_num_threads(1)
     settings = {**SETTINGS[args.data], **PAPER_POLICY, "seed": args.seed, "device": "cpu"}

@@ -9,9 +9,21 @@ moved_paths.install()
 
 from sb3_modap.common.dynamics import DynamicsEnsemble  # noqa: E402
 from sb3_modap.modap import MlpGruPolicy, MoDAP  # noqa: E402
-from sb3_modap.modap.diversity import DiversityRegularizer, MutualInformationRegularizer  # noqa: E402
+from sb3_modap.modap.diversity import (  # noqa: E402
+    DiversityRegularizer,
+    MutualInformationRegularizer,
+    OffSupportDisagreementRegularizer,
+)
 
 with open(os.path.join(os.path.dirname(__file__), "version.txt")) as file_handler:
     __version__ = file_handler.read().strip()
 
-__all__ = ["DiversityRegularizer", "DynamicsEnsemble", "MlpGruPolicy", "MoDAP", "MutualInformationRegularizer", "__version__"]
+__all__ = [
+    "DiversityRegularizer",
+    "DynamicsEnsemble",
+    "MlpGruPolicy",
+    "MoDAP",
+    "MutualInformationRegularizer",
+    "OffSupportDisagreementRegularizer",
+    "__version__",
+]

@@ -13,7 +13,12 @@ from helpers import ACT_DIM, OBS_DIM, constant_ensemble, make_policy, make_start
 from sb3_modap.common.dynamics import DynamicsEnsemble
 from sb3_modap.common.termination import never_terminate
 from sb3_modap.modap.diagnostics import mean_statistics
-from sb3_modap.modap.diversity import DiversityRegularizer, MutualInformationRegularizer, make_diversity_regularizer
+from sb3_modap.modap.diversity import (
+    DiversityRegularizer,
+    MutualInformationRegularizer,
+    OffSupportDisagreementRegularizer,
+    make_diversity_regularizer,
+)
 
 K = 3
 
@@ -132,13 +137,19 @@ def test_epistemic_scoring_needs_holdout_errors() -> None:
     assert mi_loss(ensemble, 8, scoring="literal")[0].isfinite()
 
 
-def test_gradients_reach_the_elites_not_the_policy() -> None:
+def elites_0_1_3_of_four() -> DynamicsEnsemble:
+    """A small random ensemble (seed 0) whose elites are members 0, 1 and 3, with wide ranges and holdout errors."""
     th.manual_seed(0)
     ensemble = DynamicsEnsemble(OBS_DIM, ACT_DIM, n_init_models=4, n_models=3, net_arch=[16], device="cpu")
     ensemble.obs_low.fill_(-10.0), ensemble.obs_high.fill_(10.0)
     ensemble.reward_low.fill_(-10.0), ensemble.reward_high.fill_(10.0)
     ensemble.elite_indices.copy_(th.tensor([0, 1, 3]))
     ensemble.holdout_mse_by_dim.fill_(0.1)
+    return ensemble
+
+
+def test_gradients_reach_the_elites_not_the_policy() -> None:
+    ensemble = elites_0_1_3_of_four()
     policy = make_policy()
     loss, _ = MutualInformationRegularizer(rollout_length=K).loss(
         ensemble, policy, make_start(th.randn(32, OBS_DIM)), never_terminate
@@ -252,3 +263,88 @@ def test_the_holdout_check_runs_once_per_measurement(monkeypatch) -> None:
     with pytest.raises(ValueError, match="set_holdout_errors"):
         regularizer.check(ensemble)
     assert "_checked" not in regularizer.get_settings() and "_checked" not in regularizer.__getstate__()
+
+
+def scaled_copy(deltas: np.ndarray, rewards: np.ndarray, scale: float) -> DynamicsEnsemble:
+    """Constant elites whose pre-trained reference is themselves, then moved apart ``scale`` times."""
+    ensemble = constant_ensemble(deltas, rewards, elites=list(range(len(deltas))))
+    ensemble.holdout_mse_by_dim.fill_(0.01)
+    ensemble.set_reference()
+    with th.no_grad():
+        ensemble.output_layer.bias[:, 0, : OBS_DIM + 1] *= scale
+    return ensemble
+
+
+@pytest.mark.parametrize("scale", [1.0, 1.5, 3.0])
+def test_off_support_disagreement_matches_the_closed_form(scale: float) -> None:
+    # constant means: each dimension's variance across elites is scale^2 times the reference's at every input, so the
+    # loss is relu(log(ratio) - 2 log(scale)) on every dimension (the reward too), at every step
+    deltas, rewards = np.array([[0.3, -0.2, 0.1], [-0.1, 0.4, 0.0], [0.2, 0.1, -0.3]]), np.array([0.5, -0.5, 0.1])
+    ensemble = scaled_copy(deltas, rewards, scale)
+    regularizer = OffSupportDisagreementRegularizer(variance_ratio=4.0, rollout_length=K)
+    loss, stats = regularizer.loss(ensemble, make_policy(), make_start(th.zeros(32, OBS_DIM)), never_terminate)
+    assert loss.item() == pytest.approx(max(0.0, math.log(4.0) - 2 * math.log(scale)), abs=1e-5)
+    assert float(stats["off_support_variance_ratio"]) == pytest.approx(scale**2, rel=1e-4)
+
+
+def test_off_support_disagreement_moves_the_elites_apart_off_the_data_actions_up_to_its_target(monkeypatch) -> None:
+    ensemble = elites_0_1_3_of_four()
+    regularizer = OffSupportDisagreementRegularizer(variance_ratio=3.0, rollout_length=2)
+    policy, start = make_policy(), make_start(th.randn(128, OBS_DIM))
+    with pytest.raises(ValueError, match="set_reference"):
+        regularizer.loss(ensemble, policy, start)
+    ensemble.set_reference()
+    actor_calls: list[int] = []
+    actor_step = policy.actor.step
+    monkeypatch.setattr(policy.actor, "step", lambda *args: actor_calls.append(1) or actor_step(*args))
+    loss, stats = regularizer.loss(ensemble, policy, start)
+    assert loss.item() == pytest.approx(math.log(3.0), abs=1e-5) and float(stats["off_support_variance_ratio"]) == 1.0
+    loss.backward()
+    member_grad = ensemble.output_layer.weight.grad.abs().sum(dim=(1, 2))
+    assert (member_grad[[0, 1, 3]] > 0).all() and member_grad[2] == 0  # the non-elite member is untouched
+    assert not actor_calls and all(p.grad is None for p in policy.parameters())  # uniform actions, not the actor's
+    optimizer = th.optim.Adam(ensemble.parameters(), lr=3e-3)
+
+    def train(steps: int) -> tuple[float, float]:
+        for _ in range(steps):
+            optimizer.zero_grad()
+            loss, stats = regularizer.loss(ensemble, policy, start)
+            loss.backward()
+            optimizer.step()
+        return loss.item(), float(stats["off_support_variance_ratio"])
+
+    loss_reached, ratio_reached = train(300)
+    assert loss_reached < 0.05 and ratio_reached > 3.0 * 0.9  # apart by the target (every dimension: the loss is 0)
+    # past it there is no push: the disagreement stops growing (what is left is Adam's momentum running out)
+    loss_after, ratio_after = train(300)
+    assert loss_after < 0.05 and ratio_after < 1.5 * ratio_reached, (ratio_reached, ratio_after)
+
+
+def test_off_support_disagreement_settings_and_name() -> None:
+    named = make_diversity_regularizer("disagreement", obs_clip_margin=0.3)
+    assert isinstance(named, OffSupportDisagreementRegularizer) and named.obs_clip_margin == 0.3
+    assert named.get_settings() == {"variance_ratio": 4.0, "rollout_length": None, "obs_clip_margin": 0.3, "state_noise": 0.0}
+    assert pickle.loads(pickle.dumps(named)).get_settings() == named.get_settings()
+    with pytest.raises(ValueError, match="variance_ratio must be > 1"):
+        OffSupportDisagreementRegularizer(variance_ratio=0.5)
+    with pytest.raises(ValueError, match="state_noise must be >= 0"):
+        OffSupportDisagreementRegularizer(state_noise=-1.0)
+
+
+def test_off_support_disagreement_starts_near_the_data_states_with_state_noise(monkeypatch) -> None:
+    ensemble = scaled_copy(np.array([[0.3, -0.2, 0.1], [-0.1, 0.4, 0.0]]), np.array([0.5, -0.5]), 1.0)
+    ensemble.obs_low.fill_(-100.0), ensemble.obs_high.fill_(100.0)
+    with th.no_grad():
+        ensemble.input_std[:OBS_DIM] = th.tensor([1.0, 2.0, 4.0])
+    seen: list[th.Tensor] = []
+    step = ensemble.step
+    monkeypatch.setattr(ensemble, "step", lambda obs, action, *args: seen.append(obs) or step(obs, action, *args))
+    data_states = th.full((4000, OBS_DIM), 3.0)
+    for noise in (0.0, 0.5):
+        seen.clear()
+        regularizer = OffSupportDisagreementRegularizer(rollout_length=1, state_noise=noise)
+        regularizer.loss(ensemble, make_policy(), make_start(data_states), never_terminate)
+        offset = seen[0] - data_states
+        # the first step's states: the dataset's, moved by noise times the data's std of each dimension
+        assert th.allclose(offset.std(0), noise * th.tensor([1.0, 2.0, 4.0]), rtol=0.05, atol=1e-6), offset.std(0)
+        assert offset.mean(0).abs().max() < 0.1

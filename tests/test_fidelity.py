@@ -1,4 +1,4 @@
-"""The diversity regulariser keeps every elite faithful on every dimension of the data, and diverse off it."""
+"""The diversity regularisers keep every elite faithful on every dimension of the data, and diverse off it."""
 
 import uuid
 
@@ -54,7 +54,7 @@ def standardized_disagreement(model: MoDAP, obs: np.ndarray, actions: np.ndarray
 
 
 @pytest.mark.slow
-def test_mi_keeps_the_precise_dimension_and_diversifies_off_the_data(tmp_path):
+def test_regularisers_keep_the_precise_dimension_and_diversify_off_the_data(tmp_path):
     dataset = precise_and_noisy_dataset()
     settings = dict(
         n_models=3, n_init_models=4, rollout_length=5, rollout_batch_size=500, rollout_freq=100, batch_size=64,
@@ -72,6 +72,7 @@ def test_mi_keeps_the_precise_dimension_and_diversifies_off_the_data(tmp_path):
             "frozen": dict(diversity_regularizer=None),
             "mi": dict(diversity_regularizer="mi"),
             "mi_unanchored": dict(diversity_regularizer="mi", fidelity_coef=0.0),
+            "disagreement": dict(diversity_regularizer="disagreement"),
         }.items()
     }
     for model in models.values():
@@ -86,7 +87,10 @@ def test_mi_keeps_the_precise_dimension_and_diversifies_off_the_data(tmp_path):
     data_var = data.observations.var(0)
 
     frozen_mse = per_elite_mse(models["frozen"], obs, actions, next_obs)
-    ratio = {name: per_elite_mse(models[name], obs, actions, next_obs) / frozen_mse for name in ("mi", "mi_unanchored")}
+    ratio = {
+        name: per_elite_mse(models[name], obs, actions, next_obs) / frozen_mse
+        for name in ("mi", "mi_unanchored", "disagreement")
+    }
     disagreement = {name: standardized_disagreement(m, obs, off_actions, data_var) for name, m in models.items()}
     # the regulariser acts: unanchored, it damages the precise dimension (0.2.0's failure), and it moves the models
     assert ratio["mi_unanchored"][:, 0].max() > 1.25, ratio
@@ -94,6 +98,9 @@ def test_mi_keeps_the_precise_dimension_and_diversifies_off_the_data(tmp_path):
     assert ratio["mi"].max() <= 1.25, ratio
     assert disagreement["mi"] >= 1.5 * disagreement["frozen"], disagreement
     assert disagreement["mi_unanchored"] >= disagreement["mi"], disagreement  # the price of fidelity
+    # pushed apart off the data's actions only, the elites meet both targets: within +25%, and 2x the frozen spread
+    assert ratio["disagreement"].max() <= 1.25, ratio
+    assert disagreement["disagreement"] >= 2.0 * disagreement["frozen"], disagreement
     # the logged summary names the worst elite-dimension the same way
     logged = models["mi"].dynamics_stats
     assert logged["fidelity_worst_ratio"] >= 1.0 and 0 <= logged["fidelity_worst_dim"] <= 3

@@ -20,7 +20,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_modap import DiversityRegularizer, MlpGruPolicy, MoDAP
+from sb3_modap import DiversityRegularizer, MlpGruPolicy, MoDAP, OffSupportDisagreementRegularizer
 from sb3_modap.common.dataset_errors import DatasetError
 from sb3_modap.common.embedded import EMBEDDED_BEHAVIOUR_RETURNS, EMBEDDED_DATASETS
 from sb3_modap.common.rollout import model_rollout
@@ -112,7 +112,7 @@ def rollout_actions(model: MoDAP, seed: int = 3, n_steps: int = 15) -> np.ndarra
     return np.array(actions)
 
 
-@pytest.mark.parametrize("regularizer", ["mi", None])
+@pytest.mark.parametrize("regularizer", ["mi", "disagreement", None])
 def test_learn_and_predict(dataset, regularizer):
     model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, diversity_regularizer=regularizer, **TINY)
     before = params_of(model)
@@ -333,6 +333,18 @@ def test_custom_regularizer(dataset):
     # iterations end at steps 16 and 32: two model updates of model_update_steps each
     assert regularizer.calls == 2 * TINY["model_update_steps"]
     assert "mean_logstd" in model.dynamics_stats
+
+
+def test_off_support_disagreement_trains_and_is_saved_with_its_settings(dataset, tmp_path):
+    regularizer = OffSupportDisagreementRegularizer(variance_ratio=8.0, state_noise=0.2)
+    model = MoDAP("MlpGruPolicy", "Pendulum-v1", dataset=dataset, diversity_regularizer=regularizer, **TINY)
+    model.learn(40)
+    # the elites moved apart off the data's actions, against the reference frozen before the first model update
+    assert model.dynamics.has_reference and model.dynamics_stats["off_support_variance_ratio"] > 1.0
+    model.save(tmp_path / "model.zip")
+    loaded = MoDAP.load(tmp_path / "model.zip", dataset=dataset)
+    assert isinstance(loaded.diversity_regularizer, OffSupportDisagreementRegularizer)
+    assert loaded.diversity_regularizer.get_settings() == regularizer.get_settings()
 
 
 def distance_to_nearest(points: th.Tensor, candidates: th.Tensor) -> th.Tensor:

@@ -62,6 +62,8 @@ PROTOCOLS: dict[str, dict[str, Any]] = {
 METHODS: dict[str, dict[str, Any]] = {
     "mi": dict(diversity_regularizer="mi", uncertainty_penalty=0.0),  # MoDAP
     "mi_whitened": dict(diversity_regularizer="mi_whitened", uncertainty_penalty=0.0),  # MoDAP, MI in the data's units
+    # MoDAP's loop with the elites pushed apart off the data's actions instead of the MI objective (not the paper's)
+    "disagreement": dict(diversity_regularizer="disagreement", uncertainty_penalty=0.0),
     "none": dict(diversity_regularizer=None, uncertainty_penalty=0.0),  # frozen models, no penalty (the ablation)
     "maple": dict(diversity_regularizer=None, uncertainty_penalty=0.25),  # MAPLE: frozen models, MOPO-style penalty
 }
@@ -72,10 +74,12 @@ METHOD_TUNABLE: dict[str, frozenset[str]] = {
     "maple": frozenset({"uncertainty_penalty"}),
     "mi": frozenset({"uncertainty_penalty"}),
     "mi_whitened": frozenset({"uncertainty_penalty"}),
+    "disagreement": frozenset({"uncertainty_penalty"}),
 }
 METHOD_LABELS = {
     "mi": "MoDAP (mi)",
     "mi_whitened": "MoDAP (mi, whitened)",
+    "disagreement": "MoDAP loop (off-support disagreement)",
     "none": "frozen models (none)",
     "maple": "MAPLE-mode (maple)",
 }

@@ -1,4 +1,5 @@
-"""Diversity regularisers of the dynamics ensemble: the paper's mutual-information objective and the base class."""
+"""Diversity regularisers of the dynamics ensemble: the paper's mutual-information objective, an off-support
+disagreement objective and the base class."""
 
 from __future__ import annotations
 
@@ -236,13 +237,103 @@ class MutualInformationRegularizer(DiversityRegularizer):
         return loss, {"diversity_loss": loss.detach(), "posterior_accuracy": accuracy}
 
 
+class OffSupportDisagreementRegularizer(DiversityRegularizer):
+    """
+    Make the elites disagree where the data say nothing, and nowhere else: off the data's actions, each target
+    dimension's variance across the elites' mean predictions is pushed up to ``variance_ratio`` times the pre-trained
+    (reference) elites' variance at the same inputs; beyond that it gets no gradient.
+
+    From each start (dataset states), a ``k``-step rollout takes actions drawn uniformly in the action space, so every
+    step is off the data's actions, where ``L_MLE`` and the fidelity trust region (``MoDAP(fidelity_coef=...)``, which
+    holds each elite on the data) say nothing; the next states are samples of a randomly drawn elite, detached. At
+    each step and target dimension ``d`` (the normalised ``[next_obs - obs, reward]``, so in the data's spread),
+    ``v_d`` is the variance across elites of the mean prediction, averaged over the live rows, and ``v^ref_d`` the
+    same of the frozen pre-trained elites; the loss is ``mean_d relu(log(variance_ratio * v^ref_d) - log v_d)``,
+    averaged over steps. The log makes the push relative, the same on a precise dimension as on a noisy one; the cap
+    keeps the elites from moving apart without bound where nothing holds them, which would only make the rollouts
+    worse. Its loss is 0 once the ensemble disagrees ``variance_ratio`` times as much as pre-trained off the data's
+    actions. Not the paper's objective: a direct form of what its MI objective is meant to buy
+    (``docs/diversity.md``).
+
+    :param variance_ratio: the off-support disagreement aimed at, as a multiple of the pre-trained elites' (``> 1``)
+    :param rollout_length: ``k`` (``None``: the algorithm's ``rollout_length``)
+    :param obs_clip_margin: widening of the state clipping range, as in the rollout generator
+    :param state_noise: the starts are the dataset states plus Gaussian noise of this many times the data's std of
+        each state dimension (``0``: the dataset states)
+    """
+
+    def __init__(
+        self,
+        variance_ratio: float = 4.0,
+        rollout_length: int | None = None,
+        obs_clip_margin: float = 0.1,
+        state_noise: float = 0.0,
+    ):
+        if not variance_ratio > 1:
+            raise ValueError(f"variance_ratio must be > 1 (a multiple of the pre-trained spread), got {variance_ratio!r}")
+        if not state_noise >= 0:
+            raise ValueError(f"state_noise must be >= 0 (a multiple of the data's std), got {state_noise!r}")
+        self.variance_ratio = float(variance_ratio)
+        self.rollout_length = rollout_length
+        self.obs_clip_margin = obs_clip_margin
+        self.state_noise = float(state_noise)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        state.setdefault("state_noise", 0.0)
+        self.__dict__.update(state)
+
+    def check(self, dynamics: DynamicsEnsemble) -> None:
+        if not dynamics.has_reference:
+            raise ValueError(
+                "OffSupportDisagreementRegularizer measures the disagreement against the pre-trained elites: call "
+                "dynamics.set_reference() first (MoDAP does before its first model update)."
+            )
+
+    def loss(
+        self,
+        dynamics: DynamicsEnsemble,
+        policy: MlpGruPolicy,
+        start: SegmentSamples,
+        termination_fn: TerminationFn = never_terminate,
+    ) -> tuple[th.Tensor, dict[str, float | th.Tensor]]:
+        self.check(dynamics)
+        k = self.rollout_length or start.actions.shape[1]
+        obs = start.observations[:, 0]
+        batch, device = len(obs), obs.device
+        if self.state_noise > 0:
+            low, high = dynamics.clip_bounds(self.obs_clip_margin)
+            spread = dynamics.input_std[: dynamics.obs_dim]
+            obs = (obs + self.state_noise * spread * th.randn_like(obs)).clamp(low, high)
+        alive = th.ones(batch, device=device)
+        log_target = math.log(self.variance_ratio)
+        losses, ratios = [], []
+        for _ in range(k):
+            scaled_action = th.rand(batch, dynamics.action_dim, device=device) * 2.0 - 1.0
+            action = policy.unscale_action_tensor(scaled_action)
+            generator_index = th.randint(dynamics.n_models, (batch,), device=device)
+            step = dynamics.step(obs, action, generator_index, self.obs_clip_margin)
+            weight = alive / alive.sum().clamp_min(1.0)
+            # (out,): the elites' variance of the mean, averaged over live rows, now and as pre-trained
+            variance = (step.mean.var(dim=0, unbiased=False) * weight.unsqueeze(-1)).sum(0)
+            reference = (dynamics.reference_mean(obs, action).var(dim=0, unbiased=False) * weight.unsqueeze(-1)).sum(0)
+            log_gap = th.log(reference.clamp_min(1e-12)) + log_target - th.log(variance.clamp_min(1e-12))
+            losses.append(th.relu(log_gap).mean())
+            ratios.append((variance / reference.clamp_min(1e-12)).detach().mean())
+            with th.no_grad():
+                alive = alive * (1.0 - termination_fn(obs, action, step.next_obs).float())
+            obs = step.next_obs.detach()
+        loss = th.stack(losses).mean()
+        return loss, {"diversity_loss": loss.detach(), "off_support_variance_ratio": th.stack(ratios).mean()}
+
+
 def make_diversity_regularizer(
     regularizer: str | DiversityRegularizer | None, obs_clip_margin: float = 0.1
 ) -> DiversityRegularizer | None:
     """
     :param regularizer: ``"mi"`` (or ``"mutual_information"``), ``"mi_whitened"`` (scored in the data's standardised
-        units), ``"mi_literal"`` (Eq. 4 as written: each elite's own std), ``None`` (or ``"none"``, ``"maple"``: no
-        regulariser, MAPLE-style frozen models) or an instance
+        units), ``"mi_literal"`` (Eq. 4 as written: each elite's own std), ``"disagreement"``
+        (:class:`OffSupportDisagreementRegularizer`: disagreement off the data's actions, not the paper's), ``None``
+        (or ``"none"``, ``"maple"``: no regulariser, MAPLE-style frozen models) or an instance
     :param obs_clip_margin: state clipping margin given to a regulariser made from a name
     :return: the regulariser instance, or ``None``
     """
@@ -258,9 +349,11 @@ def make_diversity_regularizer(
         return MutualInformationRegularizer(
             obs_clip_margin=obs_clip_margin, scoring="literal", detach_states=False, first_scored_step=0
         )
+    if name in ("disagreement", "off_support_disagreement"):
+        return OffSupportDisagreementRegularizer(obs_clip_margin=obs_clip_margin)
     if name in ("none", "maple"):
         return None
     raise ValueError(
-        f"Unknown diversity_regularizer {regularizer!r}: use 'mi' (MoDAP), 'mi_whitened', 'mi_literal', None (MAPLE-style) "
-        "or an instance of sb3_modap.modap.diversity.DiversityRegularizer."
+        f"Unknown diversity_regularizer {regularizer!r}: use 'mi' (MoDAP), 'mi_whitened', 'mi_literal', 'disagreement', "
+        "None (MAPLE-style) or an instance of sb3_modap.modap.diversity.DiversityRegularizer."
     )

@@ -94,7 +94,9 @@ class MoDAP(OfflineAlgorithm):
         ``docs/results.md``)
     :param hidden_refresh_freq: recompute the GRU states of the real data every this many iterations
     :param diversity_regularizer: ``"mi"`` (MoDAP), ``"mi_whitened"`` (MoDAP's MI scored in the data's standardised
-        units, ``docs/diversity.md``), ``None`` (frozen models, MAPLE-style) or a ``DiversityRegularizer``.
+        units, ``docs/diversity.md``), ``"disagreement"`` (the elites pushed apart off the data's actions, up to a
+        multiple of their pre-trained disagreement: not the paper's objective), ``None`` (frozen models, MAPLE-style)
+        or a ``DiversityRegularizer``.
         The MI loss scores every elite on every elite's rollouts: its cost grows as
         ``n_models**2 * diversity_batch_size * rollout_length`` ensemble passes per model update step
     :param diversity_coef: ``lambda``, the weight of the diversity loss
@@ -647,12 +649,12 @@ class MoDAP(OfflineAlgorithm):
         probe = MutualInformationRegularizer(self.rollout_length, obs_clip_margin=self.obs_clip_margin)
         scorer = probe if regularizer is None or frozen else regularizer
         steps = (1 if self.diversity_probe else 0) if frozen else self.model_update_steps
-        if steps > 0:
-            scorer.check(self.dynamics)
         fidelity_coef = self.fidelity_coef
         if not frozen and not self.dynamics.has_reference:
-            # the reference of the fidelity trust region and diagnostics: the ensemble as pre-trained
+            # the reference of the fidelity trust region, diagnostics and regularisers: the ensemble as pre-trained
             self.dynamics.set_reference()
+        if steps > 0:
+            scorer.check(self.dynamics)
         stats_list: list[dict[str, Any]] = []
         self.dynamics.train(not frozen)
         for _ in range(steps):
