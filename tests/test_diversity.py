@@ -348,3 +348,16 @@ def test_off_support_disagreement_starts_near_the_data_states_with_state_noise(m
         # the first step's states: the dataset's, moved by noise times the data's std of each dimension
         assert th.allclose(offset.std(0), noise * th.tensor([1.0, 2.0, 4.0]), rtol=0.05, atol=1e-6), offset.std(0)
         assert offset.mean(0).abs().max() < 0.1
+
+
+def test_off_support_disagreement_steps_after_every_row_terminated_count_zero() -> None:
+    deltas, rewards = np.array([[0.3, -0.2, 0.1], [-0.1, 0.4, 0.0]]), np.array([0.5, -0.5])
+    ensemble = scaled_copy(deltas, rewards, 1.0)
+
+    def terminate_at_once(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        return th.ones(next_obs.shape[:-1], dtype=th.bool)
+
+    regularizer = OffSupportDisagreementRegularizer(variance_ratio=4.0, rollout_length=3)
+    loss, _ = regularizer.loss(ensemble, make_policy(), make_start(th.zeros(16, OBS_DIM)), terminate_at_once)
+    # only the first step has live rows: log(4) there, nothing after, averaged over the 3 steps
+    assert loss.item() == pytest.approx(math.log(4.0) / 3, abs=1e-5)

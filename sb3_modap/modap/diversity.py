@@ -259,7 +259,7 @@ class OffSupportDisagreementRegularizer(DiversityRegularizer):
     :param rollout_length: ``k`` (``None``: the algorithm's ``rollout_length``)
     :param obs_clip_margin: widening of the state clipping range, as in the rollout generator
     :param state_noise: the starts are the dataset states plus Gaussian noise of this many times the data's std of
-        each state dimension (``0``: the dataset states)
+        each state dimension, clipped to the rollouts' state range (``0``: the dataset states)
     """
 
     def __init__(
@@ -317,7 +317,8 @@ class OffSupportDisagreementRegularizer(DiversityRegularizer):
             variance = (step.mean.var(dim=0, unbiased=False) * weight.unsqueeze(-1)).sum(0)
             reference = (dynamics.reference_mean(obs, action).var(dim=0, unbiased=False) * weight.unsqueeze(-1)).sum(0)
             log_gap = th.log(reference.clamp_min(1e-12)) + log_target - th.log(variance.clamp_min(1e-12))
-            losses.append(th.relu(log_gap).mean())
+            # a step where every row has terminated says nothing (no sync: its term is zeroed, not skipped)
+            losses.append(th.relu(log_gap).mean() * (alive.sum() > 0).float())
             ratios.append((variance / reference.clamp_min(1e-12)).detach().mean())
             with th.no_grad():
                 alive = alive * (1.0 - termination_fn(obs, action, step.next_obs).float())
