@@ -312,13 +312,14 @@ class OffSupportDisagreementRegularizer(DiversityRegularizer):
             action = policy.unscale_action_tensor(scaled_action)
             generator_index = th.randint(dynamics.n_models, (batch,), device=device)
             step = dynamics.step(obs, action, generator_index, self.obs_clip_margin)
-            weight = alive / alive.sum().clamp_min(1.0)
+            live = alive.sum()
+            weight = alive / live.clamp_min(1.0)
             # (out,): the elites' variance of the mean, averaged over live rows, now and as pre-trained
             variance = (step.mean.var(dim=0, unbiased=False) * weight.unsqueeze(-1)).sum(0)
             reference = (dynamics.reference_mean(obs, action).var(dim=0, unbiased=False) * weight.unsqueeze(-1)).sum(0)
             log_gap = th.log(reference.clamp_min(1e-12)) + log_target - th.log(variance.clamp_min(1e-12))
             # a step where every row has terminated says nothing (no sync: its term is zeroed, not skipped)
-            losses.append(th.relu(log_gap).mean() * (alive.sum() > 0).float())
+            losses.append(th.relu(log_gap).mean() * (live > 0).float())
             ratios.append((variance / reference.clamp_min(1e-12)).detach().mean())
             with th.no_grad():
                 alive = alive * (1.0 - termination_fn(obs, action, step.next_obs).float())
